@@ -130,3 +130,75 @@ def region_range(region: str) -> tuple[int, int]:
 
 
 assert N_BODY == 29 and N_TAXELS == 1062
+
+
+# --- Body actuation (DESIGN §4b) ------------------------------------------------------------
+#
+# PD gains: the values commonly used for the G1 29-DoF in Unitree's MuJoCo sim2sim deploy
+# configs (unitree_rl_gym `deploy_mujoco/configs/g1.yaml` for the legs: hip 100/2, knee 150/4,
+# ankle 40/2) and the 29-DoF whole-body sim2sim configs derived from it (waist 200/5, arms and
+# wrists 40/1). Effort limits: `actuatorfrcrange` of the Menagerie G1 29-DoF (`g1.xml`, BSD-3);
+# tests/test_sim_model.py checks them against the packaged model.
+
+_LEG_DEFAULT: Final = (-0.1, 0.0, 0.0, 0.3, -0.2, 0.0)  # unitree_rl_gym g1 default angles
+_LEG_KP: Final = (100.0, 100.0, 100.0, 150.0, 40.0, 40.0)
+_LEG_KD: Final = (2.0, 2.0, 2.0, 4.0, 2.0, 2.0)
+_LEG_EFFORT: Final = (88.0, 139.0, 88.0, 139.0, 50.0, 50.0)
+_WAIST_EFFORT: Final = (88.0, 50.0, 50.0)
+_ARM_EFFORT: Final = (25.0, 25.0, 25.0, 25.0, 25.0, 5.0, 5.0)
+
+
+def _arm_default(side: str) -> tuple[float, ...]:
+    roll = 0.2 if side == "left" else -0.2  # Menagerie "stand" keyframe
+    return (0.2, roll, 0.0, 1.28, 0.0, 0.0, 0.0)
+
+
+#: Default (standing) pose of the 29 body joints in BODY_JOINTS order, [rad].
+DEFAULT_POSE: Final[tuple[float, ...]] = (
+    *_LEG_DEFAULT,
+    *_LEG_DEFAULT,
+    0.0,
+    0.0,
+    0.0,
+    *_arm_default("left"),
+    *_arm_default("right"),
+)
+#: PD stiffness per body joint, [N m / rad].
+BODY_KP: Final[tuple[float, ...]] = (*_LEG_KP, *_LEG_KP, 200.0, 200.0, 200.0, *(40.0,) * 14)
+#: PD damping per body joint, [N m s / rad].
+BODY_KD: Final[tuple[float, ...]] = (*_LEG_KD, *_LEG_KD, 5.0, 5.0, 5.0, *(1.0,) * 14)
+#: Effort (torque) limit per body joint, [N m].
+BODY_EFFORT_LIMIT: Final[tuple[float, ...]] = (
+    *_LEG_EFFORT,
+    *_LEG_EFFORT,
+    *_WAIST_EFFORT,
+    *_ARM_EFFORT,
+    *_ARM_EFFORT,
+)
+#: Pelvis height below which the robot counts as fallen, [m] (DESIGN §4b).
+FALLEN_HEIGHT: Final = 0.18
+#: Projected-gravity z above which the robot counts as fallen (DESIGN §4b).
+FALLEN_GRAVITY_Z: Final = -0.25
+
+
+# --- Hand actuation and coupling (DESIGN §4) ------------------------------------------------
+
+#: The joint each hand actuator drives, in HAND_ACTUATORS order.
+HAND_ACT_JOINTS: Final = ("little_1", "ring_1", "middle_1", "index_1", "thumb_2", "thumb_1")
+FINGER_RANGE: Final = (0.0, 1.4381)  # finger_1, [rad]
+THUMB_ROTATION_RANGE: Final = (0.0, 1.1641)  # thumb_1, [rad]
+THUMB_BEND_RANGE: Final = (0.0, 0.5864)  # thumb_2, [rad]
+#: Target range per hand actuator, [rad], in HAND_ACTUATORS order.
+HAND_ACT_RANGE: Final[tuple[tuple[float, float], ...]] = (
+    *(FINGER_RANGE,) * 4,
+    THUMB_BEND_RANGE,
+    THUMB_ROTATION_RANGE,
+)
+#: Coupled joints: (follower, leader, ratio) with q_follower = ratio * q_leader.
+HAND_COUPLINGS: Final[tuple[tuple[str, str, float], ...]] = (
+    *((f"{f}_2", f"{f}_1", 1.0843) for f in ("little", "ring", "middle", "index")),
+    ("thumb_3", "thumb_2", 0.8024),
+    ("thumb_4", "thumb_3", 0.9487),
+)
+
+assert len(DEFAULT_POSE) == len(BODY_KP) == len(BODY_KD) == len(BODY_EFFORT_LIMIT) == N_BODY

@@ -1,0 +1,358 @@
+"""The bus: typed publishers and subscribers over zenoh-python, keyed htd/<robot>/<suffix>.
+
+- Sessions are zenoh peers. With no router and no multicast, every session listens on
+  the loopback *rendezvous* endpoint if it is free and on an ephemeral loopback port, and
+  connects to the rendezvous; zenoh's gossip then links every pair of peers directly.
+  Whoever holds the rendezvous may exit: the next session to retry takes it over.
+  Multi-host: set `connect` to a zenoh router's endpoint (and `multicast` if wanted).
+- Inputs never block a loop: a subscriber is a zenoh RingChannel(1) ("latest") or a
+  FifoChannel ("fifo") read with `try_recv`; no work runs inside zenoh callbacks.
+- Payloads over `shm_threshold` bytes go through zenoh shared memory: the message is
+  encoded into a reused buffer and copied once into a shared-memory chunk.
+- A buffer that does not decode is dropped and counted, with one log line per key and
+  reason; it never raises into the loop.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Generic, Literal, Protocol, TypeVar
+
+import zenoh
+
+from .config import ConfigError
+from .messages import SERVICE_TOKEN_GROUP, Topic
+from .robot import ROBOT
+from .wire import Message, WireError
+
+log = logging.getLogger("htd.bus")
+
+M = TypeVar("M", bound=Message)
+
+DEFAULT_RENDEZVOUS = "tcp/127.0.0.1:7447"
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """Zenoh session settings. Endpoints use zenoh locators, e.g. tcp/127.0.0.1:7447."""
+
+    robot: str = ROBOT
+    mode: Literal["peer", "client"] = "peer"
+    rendezvous: str = DEFAULT_RENDEZVOUS  # "" disables the loopback rendezvous
+    connect: tuple[str, ...] = ()  # extra endpoints, e.g. a router for multi-host use
+    listen: tuple[str, ...] = ()  # extra listen endpoints
+    multicast: bool = False  # multicast scouting (LAN discovery); off keeps traffic local
+    shm: bool = True
+    shm_pool_mib: int = 64
+    shm_threshold: int = 3072  # payloads of at least this many bytes use shared memory
+    lease_ms: int = 1000  # a hung peer's liveliness token drops after this
+
+    def __post_init__(self) -> None:
+        if not self.robot or "/" in self.robot or "*" in self.robot:
+            raise ConfigError(f"bus.robot: {self.robot!r} must be a non-empty key chunk")
+        for key, eps in (
+            ("rendezvous", (self.rendezvous,) if self.rendezvous else ()),
+            ("connect", self.connect),
+            ("listen", self.listen),
+        ):
+            for ep in eps:
+                proto, sep, addr = ep.partition("/")
+                if not sep or proto not in ("tcp", "udp", "quic", "tls", "unixsock-stream"):
+                    raise ConfigError(
+                        f"bus.{key}: bad endpoint {ep!r}; expected PROTO/ADDRESS with PROTO "
+                        "one of tcp, udp, quic, tls, unixsock-stream (e.g. tcp/127.0.0.1:7447)"
+                    )
+                if proto in ("tcp", "udp", "quic", "tls") and ":" not in addr:
+                    raise ConfigError(f"bus.{key}: endpoint {ep!r} has no port")
+        if self.mode == "client" and not (self.connect or self.rendezvous):
+            raise ConfigError("bus.mode: 'client' needs bus.connect or bus.rendezvous")
+        if self.lease_ms < 100:
+            raise ConfigError(f"bus.lease_ms: {self.lease_ms} is below the minimum 100")
+
+    def zenoh_config(self) -> zenoh.Config:
+        c = zenoh.Config()
+        c.insert_json5("mode", json.dumps(self.mode))
+        c.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
+        listen = list(self.listen)
+        connect = list(self.connect)
+        if self.rendezvous:
+            connect.append(self.rendezvous)
+            if self.mode == "peer":
+                host = self.rendezvous.rsplit(":", 1)[0]
+                listen = [self.rendezvous, f"{host}:0", *listen]
+        if self.mode == "peer" and not listen:
+            listen = ["tcp/127.0.0.1:0"]
+        retry = json.dumps(
+            {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
+        )
+        if self.mode == "peer":
+            c.insert_json5("listen/endpoints", json.dumps(listen))
+            c.insert_json5("listen/exit_on_failure", "false")
+            c.insert_json5("listen/retry", retry)
+        c.insert_json5("connect/endpoints", json.dumps(connect))
+        c.insert_json5("connect/exit_on_failure", "false")
+        c.insert_json5("connect/timeout_ms", "-1" if self.mode == "peer" else "5000")
+        c.insert_json5("connect/retry", retry)
+        c.insert_json5("transport/link/tx/lease", str(self.lease_ms))
+        c.insert_json5("transport/shared_memory/enabled", json.dumps(self.shm))
+        return c
+
+
+def key_of(robot: str, topic: Topic | str) -> str:
+    suffix = topic.suffix if isinstance(topic, Topic) else topic
+    return f"htd/{robot}/{suffix}"
+
+
+@dataclass
+class Counters:
+    """Per-subscriber receive accounting."""
+
+    received: int = 0
+    bad: Counter[str] = field(default_factory=Counter)  # by reason
+    lost: int = 0  # sequence gaps in a fifo subscriber: messages lost
+    skipped: int = 0  # sequence gaps in a latest subscriber: overwritten by newer ones
+    restarts: int = 0  # sequence went backwards: publisher restarted or a second one
+
+
+class Publisher(Generic[M]):
+    """Publishes one topic. `put` encodes into a reused buffer: one copy per field."""
+
+    def __init__(
+        self,
+        key: str,
+        topic: Topic,
+        send: Callable[[bytearray], None],
+        close: Callable[[], None] = lambda: None,
+    ) -> None:
+        self.topic = topic
+        self.key = key
+        self._send = send
+        self._close = close
+        self._buf = bytearray(0)
+        self.seq = 0
+
+    def put(self, msg: M, sim_ns: int, wall_ns: int | None = None) -> None:
+        """Send `msg` stamped with `sim_ns` (and `wall_ns`, default now) [ns]."""
+        n = msg.nbytes()
+        if len(self._buf) != n:
+            self._buf = bytearray(n)
+        wall = time.time_ns() if wall_ns is None else wall_ns
+        msg.encode_into(self._buf, self.seq, sim_ns, wall)
+        msg.seq, msg.sim_ns, msg.wall_ns = self.seq, sim_ns, wall
+        self.seq += 1
+        self._send(self._buf)
+
+    def close(self) -> None:
+        self._close()
+
+
+class Subscriber(Generic[M]):
+    """Receives one topic; `try_recv` never blocks. Malformed buffers are counted."""
+
+    def __init__(self, key: str, topic: Topic, source: Source, mode: str = "latest") -> None:
+        self.topic = topic
+        self.type: type[M] = topic.type  # type: ignore[assignment]
+        self.key = key
+        self.mode = mode
+        self._source = source
+        self.counters = Counters()
+        self._last_seq: int | None = None
+        self._logged: set[str] = set()
+
+    def try_recv(self) -> M | None:
+        """The next (fifo) or newest (latest) valid message, or None if there is none."""
+        while True:
+            data = self._source.try_recv()
+            if data is None:
+                return None
+            msg = self._decode(data)
+            if msg is not None:
+                return msg
+
+    def recv(self, timeout: float) -> M | None:
+        """Wait up to `timeout` [s] for a message (spin briefly, then sleep in small steps)."""
+        deadline = time.perf_counter() + timeout
+        spin_until = time.perf_counter() + 0.0005
+        while True:
+            msg = self.try_recv()
+            if msg is not None:
+                return msg
+            now = time.perf_counter()
+            if now >= deadline:
+                return None
+            if now > spin_until:
+                time.sleep(0.00005)
+
+    def _decode(self, data: bytes) -> M | None:
+        try:
+            msg = self.type.decode(data)
+        except WireError as e:
+            self.counters.bad[e.reason] += 1
+            if e.reason not in self._logged:
+                self._logged.add(e.reason)
+                log.warning("dropping malformed message on %s (%s): %s", self.key, e.reason, e)
+            return None
+        self.counters.received += 1
+        last = self._last_seq
+        if last is not None:
+            if msg.seq > last + 1:
+                if self.mode == "fifo":
+                    self.counters.lost += msg.seq - last - 1
+                else:
+                    self.counters.skipped += msg.seq - last - 1
+            elif msg.seq <= last:
+                self.counters.restarts += 1
+        self._last_seq = msg.seq
+        return msg
+
+    def close(self) -> None:
+        self._source.close()
+
+
+class Source(Protocol):
+    """Where a subscriber's buffers come from (a zenoh channel, or the in-memory bus)."""
+
+    def try_recv(self) -> bytes | None: ...
+    def close(self) -> None: ...
+
+
+class ZenohSource:
+    def __init__(self, session: zenoh.Session, key: str, mode: str, depth: int) -> None:
+        if mode not in ("latest", "fifo"):
+            raise ConfigError(f"subscriber mode {mode!r}; valid: 'latest', 'fifo'")
+        handler = (
+            zenoh.handlers.RingChannel(1) if mode == "latest" else zenoh.handlers.FifoChannel(depth)
+        )
+        self._sub = session.declare_subscriber(key, handler)
+
+    def try_recv(self) -> bytes | None:
+        sample = self._sub.try_recv()
+        return None if sample is None else sample.payload.to_bytes()
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class RawSubscriber:
+    """Raw buffers on a key expression (for echo, hz and the recorder)."""
+
+    def __init__(self, session: zenoh.Session, robot: str, key_expr: str, depth: int) -> None:
+        self.prefix = f"htd/{robot}/"
+        self._sub = session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(depth))
+
+    def try_recv(self) -> tuple[str, bytes] | None:
+        sample = self._sub.try_recv()
+        if sample is None:
+            return None
+        key = str(sample.key_expr)
+        return key.removeprefix(self.prefix), sample.payload.to_bytes()
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class ZenohBus:
+    """One zenoh session for one process. Use as a context manager."""
+
+    def __init__(self, cfg: BusConfig | None = None) -> None:
+        self.cfg = cfg or BusConfig()
+        try:
+            self.session = zenoh.open(self.cfg.zenoh_config())
+        except zenoh.ZError as e:
+            raise ConfigError(f"bus: zenoh could not open a session: {e}") from e
+        self._shm: Any = None
+        if self.cfg.shm:
+            from zenoh import shm
+
+            self._shm_mod = shm
+            self._shm = shm.ShmProvider.default_backend(self.cfg.shm_pool_mib * 1024 * 1024)
+            self._policy = shm.BlockOn(shm.GarbageCollect())
+        self._tokens: list[zenoh.LivelinessToken] = []
+        self.shm_sent = 0
+
+    def __enter__(self) -> ZenohBus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def payload(self, buf: bytearray) -> Any:
+        """What to hand to zenoh for `buf`: a shared-memory chunk when large enough."""
+        if self._shm is not None and len(buf) >= self.cfg.shm_threshold:
+            try:
+                chunk = self._shm.alloc(len(buf), self._policy)
+            except zenoh.ZError:
+                return buf
+            chunk[0 : len(buf)] = buf
+            self.shm_sent += 1
+            return chunk
+        return buf
+
+    def publisher(self, topic: Topic) -> Publisher[Any]:
+        key = key_of(self.cfg.robot, topic)
+        pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        return Publisher(key, topic, lambda buf: pub.put(self.payload(buf)), pub.undeclare)
+
+    def subscriber(
+        self, topic: Topic, mode: Literal["latest", "fifo"] = "latest", depth: int = 256
+    ) -> Subscriber[Any]:
+        key = key_of(self.cfg.robot, topic)
+        return Subscriber(key, topic, ZenohSource(self.session, key, mode, depth), mode)
+
+    def raw_subscriber(self, key_expr: str | None = None, depth: int = 4096) -> RawSubscriber:
+        expr = key_expr or f"htd/{self.cfg.robot}/**"
+        return RawSubscriber(self.session, self.cfg.robot, expr, depth)
+
+    # -- presence -------------------------------------------------------------------------
+
+    def declare_token(self, service: str) -> None:
+        key = key_of(self.cfg.robot, f"{SERVICE_TOKEN_GROUP}/{service}")
+        self._tokens.append(self.session.liveliness().declare_token(key))
+
+    def alive(self, timeout: float = 0.5) -> set[str]:
+        """Names of the services whose liveliness token is present now."""
+        prefix = key_of(self.cfg.robot, f"{SERVICE_TOKEN_GROUP}/")
+        replies = self.session.liveliness().get(prefix + "*", timeout=timeout)
+        names = set()
+        for reply in replies:
+            if reply.ok is not None:
+                names.add(str(reply.ok.key_expr).removeprefix(prefix))
+        return names
+
+    def watch_alive(self) -> AliveWatcher:
+        return AliveWatcher(self)
+
+    def close(self) -> None:
+        for t in self._tokens:
+            t.undeclare()
+        self._tokens.clear()
+        if not self.session.is_closed():
+            self.session.close()
+
+
+class AliveWatcher:
+    """Tracks the set of live services from liveliness events (with history)."""
+
+    def __init__(self, bus: ZenohBus) -> None:
+        self.prefix = key_of(bus.cfg.robot, f"{SERVICE_TOKEN_GROUP}/")
+        self._sub = bus.session.liveliness().declare_subscriber(
+            self.prefix + "*", zenoh.handlers.FifoChannel(1024), history=True
+        )
+        self.alive: dict[str, float] = {}  # name -> wall time it appeared
+        self.gone: dict[str, float] = {}  # name -> wall time it disappeared
+
+    def poll(self) -> set[str]:
+        while (s := self._sub.try_recv()) is not None:
+            name = str(s.key_expr).removeprefix(self.prefix)
+            if s.kind == zenoh.SampleKind.PUT:
+                self.alive[name] = time.time()
+                self.gone.pop(name, None)
+            else:
+                self.alive.pop(name, None)
+                self.gone[name] = time.time()
+        return set(self.alive)

@@ -1,0 +1,134 @@
+"""Clocks: the realtime rate loop, tick schedules on sim time, and the lockstep driver.
+
+Lockstep rounding (DESIGN §2): a service at `rate_hz` over physics at `physics_hz` ticks
+at the first physics step at or after each nominal time k / rate_hz, i.e. at steps
+ceil(k * physics_hz / rate_hz). 50 Hz over 200 Hz: 0, 4, 8, ...; 30 Hz: 0, 7, 14, 20, 27, ...
+"""
+
+from __future__ import annotations
+
+import time
+from fractions import Fraction
+from typing import NamedTuple
+
+from .messages import Ack, Clock, Topic, ack_topic
+
+
+class Schedule:
+    """Which physics steps are ticks of a service at `rate_hz` (exact rational arithmetic)."""
+
+    def __init__(self, rate_hz: float, physics_hz: int) -> None:
+        if rate_hz <= 0 or physics_hz <= 0:
+            raise ValueError(f"rates must be positive: rate_hz={rate_hz}, physics_hz={physics_hz}")
+        self.ratio = Fraction(rate_hz).limit_denominator(10_000) / physics_hz  # ticks per step
+        if self.ratio > 1:
+            raise ValueError(f"rate {rate_hz} Hz is above the physics rate {physics_hz} Hz")
+
+    def count(self, step: int) -> int:
+        """Number of ticks at or before `step` (the tick index of `step` plus one)."""
+        # tick k is at step ceil(k / ratio); ticks at or before s: k <= s * ratio
+        return int(step * self.ratio) + 1 if step >= 0 else 0
+
+    def is_tick(self, step: int) -> bool:
+        return step == 0 or self.count(step) > self.count(step - 1)
+
+    def last_at_or_before(self, step: int) -> int:
+        """The physics step of the newest tick at or before `step`."""
+        k = self.count(step) - 1
+        return -(-k * self.ratio.denominator // self.ratio.numerator)  # ceil(k / ratio)
+
+
+class RateClock:
+    """A realtime rate loop: sleep to ~0.3 ms before the deadline, then spin.
+
+    Measured here: plain time.sleep is 130-170 us late at the median; sleep+spin < 1 us.
+    A late tick is an overrun; the schedule then skips to the next future deadline
+    instead of bursting to catch up.
+    """
+
+    SPIN_S = 0.0003
+
+    def __init__(self, rate_hz: float) -> None:
+        self.period = 1.0 / rate_hz
+        self.next = time.perf_counter()
+        self.overruns = 0
+
+    def wait(self) -> float:
+        """Block until the next tick; return the lateness in [s] of this tick."""
+        target = self.next
+        now = time.perf_counter()
+        if target - now > self.SPIN_S:
+            time.sleep(target - now - self.SPIN_S)
+        while (now := time.perf_counter()) < target:
+            pass
+        late = now - target
+        self.next = target + self.period
+        if now > self.next:  # we missed at least one whole period
+            self.overruns += 1
+            missed = int((now - target) / self.period)
+            self.next = target + (missed + 1) * self.period
+        return late
+
+
+class TickResult(NamedTuple):
+    step: int
+    missing: tuple[str, ...]  # required services that did not answer in time
+
+
+class LockstepDriver:
+    """The sim side of lockstep: publish `clock` for a step, wait for the answers.
+
+    `required` maps service name -> its rate [Hz]; a service answers only the steps of
+    its own schedule. A service that does not answer within `timeout_s` (wall) is
+    reported in `missing`; the caller applies the stale-command rule and goes on.
+    """
+
+    def __init__(
+        self,
+        bus: object,
+        physics_hz: int,
+        required: dict[str, float],
+        timeout_s: float = 1.0,
+        clock_topic: Topic | None = None,
+    ) -> None:
+        from .messages import CLOCK
+
+        self.physics_hz = physics_hz
+        self.dt_ns = 1_000_000_000 // physics_hz
+        self.timeout_s = timeout_s
+        self._clock = bus.publisher(clock_topic or CLOCK)  # type: ignore[attr-defined]
+        self._schedules = {n: Schedule(r, physics_hz) for n, r in required.items()}
+        self._acks = {
+            n: bus.subscriber(ack_topic(n), mode="fifo")  # type: ignore[attr-defined]
+            for n in required
+        }
+        self._answered: dict[str, int] = {n: -1 for n in required}
+        self.timeouts: dict[str, int] = {n: 0 for n in required}
+        self._msg = Clock()
+
+    def due(self, step: int) -> list[str]:
+        return [n for n, s in self._schedules.items() if s.is_tick(step)]
+
+    def tick(self, step: int) -> TickResult:
+        """Publish the clock for `step` and wait until every service due at it answered."""
+        self._msg.step[...] = step
+        self._msg.dt_ns[...] = self.dt_ns
+        self._clock.put(self._msg, sim_ns=step * self.dt_ns)
+        waiting = set(self.due(step))
+        deadline = time.perf_counter() + self.timeout_s
+        while waiting:
+            for name in list(waiting):
+                while (ack := self._acks[name].try_recv()) is not None:
+                    self._answered[name] = int(ack.step)
+                if self._answered[name] >= step:
+                    waiting.discard(name)
+            if waiting and time.perf_counter() > deadline:
+                for name in waiting:
+                    self.timeouts[name] += 1
+                return TickResult(step, tuple(sorted(waiting)))
+            if waiting:
+                time.sleep(0.00002)
+        return TickResult(step, ())
+
+
+__all__ = ["Ack", "LockstepDriver", "RateClock", "Schedule", "TickResult"]

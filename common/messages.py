@@ -1,0 +1,223 @@
+"""Every message type of the runtime, defined once, and the topics they travel on.
+
+A `Topic` pairs a key suffix (under `htd/<robot>/`) with its message type. Services,
+the recorder and the CLI all take keys from here.
+"""
+
+from __future__ import annotations
+
+from typing import Final, NamedTuple
+
+from .robot import N_HAND_ACT, N_JOINTS, N_LOWER, N_TAXELS, N_UPPER
+from .wire import Field, Message
+
+N_KEYPOINTS: Final = 21  # MediaPipe / OpenXR-style hand keypoint order
+
+
+# -- time and episodes -----------------------------------------------------------------
+
+
+class Clock(Message):
+    """Lockstep tick from the sim: physics step index; header sim_ns is its time."""
+
+    step = Field("<i8", (), "physics step index since the episode start")
+    dt_ns = Field("<i8", (), "physics period in [ns]")
+
+
+class Ack(Message):
+    """A service's answer to a lockstep tick, published after its outputs."""
+
+    step = Field("<i8", (), "physics step index of the tick answered")
+
+
+class EpisodeEvent(Message):
+    event = Field("<u1", (), "0 = start, 1 = stop")
+    task = Field("S32")
+    seed = Field("<i8")
+    episode = Field("<i8")
+    success = Field("<u1")
+    score = Field("<f8")
+    reason = Field("S64", (), "why it stopped: done, timeout, fallen, nan, request")
+
+
+class ResetRequest(Message):
+    task = Field("S32")
+    seed = Field("<i8")
+
+
+# -- state and senses ------------------------------------------------------------------
+
+
+class JointState(Message):
+    """Body (29) then hand (24) joints, in common.robot order."""
+
+    q = Field("<f8", (N_JOINTS,), "position in [rad]")
+    dq = Field("<f8", (N_JOINTS,), "velocity in [rad/s]")
+    tau = Field("<f8", (N_JOINTS,), "actuator torque in [N m]")
+
+
+class BaseState(Message):
+    pos = Field("<f8", (3,), "pelvis position, world, [m]")
+    quat = Field("<f8", (4,), "pelvis orientation, world, w x y z")
+    lin_vel = Field("<f8", (3,), "pelvis linear velocity, world, [m/s]")
+    ang_vel = Field("<f8", (3,), "pelvis angular velocity, body frame, [rad/s]")
+    gravity = Field("<f8", (3,), "projected gravity, body frame, unit")
+    torso_quat = Field("<f8", (4,), "torso orientation, world, w x y z")
+
+
+class Tactile(Message):
+    """One hand's 1062 taxels, raw counts 0..4095, flat order of common.robot."""
+
+    counts = Field("<u2", (N_TAXELS,))
+
+
+class HandForce(Message):
+    """One hand's per-actuator force, hand order (little .. thumb rotation), [N]."""
+
+    force = Field("<f8", (N_HAND_ACT,))
+
+
+class Image(Message):
+    """An RGB camera frame, row-major H x W x 3."""
+
+    rgb = Field("<u1", ("H", "W", 3))
+
+
+# -- commands (the commander's output; DESIGN §5) ----------------------------------------
+
+
+class BodyCommand(Message):
+    vel = Field("<f8", (3,), "base velocity vx [m/s], vy [m/s], wz [rad/s]")
+    rpy = Field("<f8", (3,), "torso roll, pitch, yaw [rad]")
+    height = Field("<f8", (), "torso height [m]")
+
+
+class WristCommand(Message):
+    """Left then right wrist pose targets in the robot frame."""
+
+    pos = Field("<f8", (2, 3), "[m]")
+    quat = Field("<f8", (2, 4), "w x y z")
+
+
+class HandCommand(Message):
+    """Left then right human hand keypoints in each wrist frame, [m]."""
+
+    keypoints = Field("<f8", (2, N_KEYPOINTS, 3))
+
+
+# -- joint targets ---------------------------------------------------------------------
+
+
+class LowerTarget(Message):
+    q = Field("<f8", (N_LOWER,), "legs + waist position targets [rad]")
+
+
+class UpperTarget(Message):
+    q = Field("<f8", (N_UPPER,), "arm position targets [rad]")
+
+
+class HandTarget(Message):
+    q = Field("<f8", (2, N_HAND_ACT), "left, right actuator targets [rad], hand order")
+
+
+# -- policy ----------------------------------------------------------------------------
+
+
+class ActionChunk(Message):
+    """H future actions of D dims; header sim_ns is the observation time it came from."""
+
+    actions = Field("<f4", ("H", "D"))
+    dt_ns = Field("<i8", (), "time between chunk steps [ns]")
+
+
+class PolicyStatus(Message):
+    state = Field("S16", (), "running, loading, refused, idle")
+    checkpoint = Field("S256")
+    sha256 = Field("S64")
+    step = Field("<i8", (), "training step of the running checkpoint")
+    reason = Field("S256", (), "why the last load was refused, if it was")
+    swaps = Field("<i8")
+    refused = Field("<i8")
+
+
+class PolicyLoad(Message):
+    path = Field("S256")
+
+
+# -- services --------------------------------------------------------------------------
+
+
+class ServiceStatus(Message):
+    """Published by every service about once a second; `htd ps` shows it."""
+
+    pid = Field("<i8")
+    ticks = Field("<i8")
+    rate_hz = Field("<f8", (), "measured tick rate")
+    overruns = Field("<i8", (), "ticks that took longer than their period")
+    bad_msgs = Field("<i8", (), "received buffers dropped as malformed")
+    lost_msgs = Field("<i8", (), "gaps in received sequence numbers")
+    stale = Field("<i8", (), "ticks where an input was past its deadline")
+    detail = Field("S256", (), "free text, e.g. the stale inputs")
+
+
+class Topic(NamedTuple):
+    """A key suffix under htd/<robot>/ and the message type that travels on it."""
+
+    suffix: str
+    type: type[Message]
+
+
+CLOCK: Final = Topic("clock", Clock)
+EPISODE: Final = Topic("episode", EpisodeEvent)
+SIM_RESET: Final = Topic("sim/reset", ResetRequest)
+JOINTS: Final = Topic("state/joints", JointState)
+BASE: Final = Topic("state/base", BaseState)
+TACTILE_LEFT: Final = Topic("sense/tactile/left", Tactile)
+TACTILE_RIGHT: Final = Topic("sense/tactile/right", Tactile)
+HAND_FORCE_LEFT: Final = Topic("sense/hand_force/left", HandForce)
+HAND_FORCE_RIGHT: Final = Topic("sense/hand_force/right", HandForce)
+CAMERA_HEAD_LEFT: Final = Topic("camera/head_left", Image)
+CAMERA_HEAD_RIGHT: Final = Topic("camera/head_right", Image)
+CAMERA_WRIST_LEFT: Final = Topic("camera/wrist_left", Image)
+CAMERA_WRIST_RIGHT: Final = Topic("camera/wrist_right", Image)
+CMD_BODY: Final = Topic("cmd/body", BodyCommand)
+CMD_WRIST: Final = Topic("cmd/wrist", WristCommand)
+CMD_HAND: Final = Topic("cmd/hand", HandCommand)
+TARGET_LOWER: Final = Topic("target/lower", LowerTarget)
+TARGET_UPPER: Final = Topic("target/upper", UpperTarget)
+TARGET_HAND: Final = Topic("target/hand", HandTarget)
+POLICY_CHUNK: Final = Topic("policy/chunk", ActionChunk)
+POLICY_DREAM: Final = Topic("policy/dream", ActionChunk)
+POLICY_STATUS: Final = Topic("policy/status", PolicyStatus)
+POLICY_LOAD: Final = Topic("policy/load", PolicyLoad)
+
+CAMERAS: Final = (CAMERA_HEAD_LEFT, CAMERA_HEAD_RIGHT, CAMERA_WRIST_LEFT, CAMERA_WRIST_RIGHT)
+
+#: Every fixed topic, for `htd list`, the recorder and `htd echo`.
+TOPICS: Final[tuple[Topic, ...]] = tuple(
+    v for v in list(globals().values()) if isinstance(v, Topic)
+)
+
+
+def ack_topic(service: str) -> Topic:
+    return Topic(f"ack/{service}", Ack)
+
+
+def status_topic(service: str) -> Topic:
+    return Topic(f"status/{service}", ServiceStatus)
+
+
+SERVICE_TOKEN_GROUP: Final = "svc"  # liveliness tokens htd/<robot>/svc/<service>
+
+
+def topic_for(suffix: str) -> Topic | None:
+    """The topic of a key suffix, including the per-service ack/ and status/ keys."""
+    for t in TOPICS:
+        if t.suffix == suffix:
+            return t
+    group, _, name = suffix.partition("/")
+    if name and group == "ack":
+        return ack_topic(name)
+    if name and group == "status":
+        return status_topic(name)
+    return None

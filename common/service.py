@@ -1,0 +1,264 @@
+"""The service base: owns the loop, the bus, the clock, liveliness and the stale-input rule.
+
+A subclass holds only its logic:
+
+    class Echo(Service[EchoConfig]):
+        name = "echo"
+        def setup(self):  self.cmd = self.input(CMD_BODY, deadline_s=0.1)
+        def step(self, tick):
+            got = self.latest(self.cmd)
+            if got.stale: ...  # the subclass decides what "safe" means
+            self.publish(TARGET_LOWER, LowerTarget(q=...))
+
+Realtime: ticks on its own `RateClock`. Lockstep: ticks on the sim's `clock` messages
+whose step is on this service's schedule, then publishes `ack/<name>` for that step.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Generic, Literal, NamedTuple, TypeVar
+
+from .bus import BusConfig, Publisher, Subscriber
+from .clock import RateClock, Schedule
+from .config import ConfigError
+from .messages import CLOCK, Ack, Clock, ServiceStatus, Topic, ack_topic, status_topic
+from .wire import Message
+
+log = logging.getLogger("htd.service")
+
+M = TypeVar("M", bound=Message)
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """What every service has. Service configs subclass this and add their own keys."""
+
+    rate_hz: float = 50.0
+    clock: Literal["realtime", "lockstep"] = "realtime"
+    physics_hz: int = 200
+    lockstep_timeout_s: float = 1.0  # wall time to wait for a synced input in lockstep
+    status_hz: float = 1.0
+    bus: BusConfig = field(default_factory=BusConfig)
+
+    def __post_init__(self) -> None:
+        if self.rate_hz <= 0:
+            raise ConfigError(f"rate_hz: {self.rate_hz} must be > 0")
+        if self.clock not in ("realtime", "lockstep"):
+            raise ConfigError(f"clock: {self.clock!r}; valid: 'realtime', 'lockstep'")
+        if self.clock == "lockstep" and self.rate_hz > self.physics_hz:
+            raise ConfigError(f"rate_hz: {self.rate_hz} exceeds physics_hz {self.physics_hz}")
+
+
+C = TypeVar("C", bound=ServiceConfig)
+
+
+class Tick(NamedTuple):
+    index: int  # this service's tick count since start
+    sim_ns: int  # sim time of the tick [ns] (lockstep: exact; realtime: newest clock seen)
+    wall_ns: int  # wall time at the start of the tick [ns]
+    step: int  # physics step of the tick (lockstep), or -1
+
+
+class Latest(NamedTuple, Generic[M]):
+    msg: M | None
+    age_s: float  # inf when nothing was received
+    stale: bool
+
+
+class Input(Generic[M]):
+    """A "newest message" input with a deadline. In lockstep with `sync_hz` set, the
+    service waits (up to lockstep_timeout_s) for the producer's message of the current
+    step before ticking: the producer ticks at `sync_hz` on the same schedule rule."""
+
+    def __init__(self, sub: Subscriber[M], deadline_s: float, sync: Schedule | None) -> None:
+        self.sub = sub
+        self.deadline_s = deadline_s
+        self.sync = sync
+        self.msg: M | None = None
+        self.stale_ticks = 0
+
+    def poll(self) -> None:
+        while (m := self.sub.try_recv()) is not None:
+            self.msg = m
+
+    def age(self, tick: Tick, lockstep: bool) -> float:
+        if self.msg is None:
+            return float("inf")
+        if lockstep:
+            return (tick.sim_ns - self.msg.sim_ns) / 1e9
+        return (tick.wall_ns - self.msg.wall_ns) / 1e9
+
+
+class Service(Generic[C]):
+    """Base class of every service. Subclasses set `name` and implement setup/step."""
+
+    name: ClassVar[str] = "service"
+    config_type: ClassVar[type[ServiceConfig]] = ServiceConfig
+
+    def __init__(self, cfg: C, bus: Any, name: str | None = None) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        if name is not None:
+            self.name = name
+        self.inputs: list[Input[Any]] = []
+        self._pubs: dict[str, Publisher[Any]] = {}
+        self._stop = threading.Event()
+        self.ticks = 0
+        self.overruns = 0
+        self.stale = 0
+        self._tick: Tick = Tick(0, 0, time.time_ns(), -1)
+        self._stale_now: list[str] = []
+
+    # -- for subclasses -------------------------------------------------------------------
+
+    def setup(self) -> None:
+        """Declare inputs and outputs; build anything heavy."""
+
+    def step(self, tick: Tick) -> None:
+        """One tick of the service's logic."""
+
+    def teardown(self) -> None:
+        """Release what setup built."""
+
+    def detail(self) -> str:
+        """Free text for `htd ps` (default: the stale inputs)."""
+        return ("stale: " + ",".join(self._stale_now)) if self._stale_now else ""
+
+    def input(
+        self, topic: Topic, deadline_s: float = 0.1, sync_hz: float | None = None
+    ) -> Input[Any]:
+        sched = None
+        if sync_hz is not None and self.cfg.clock == "lockstep":
+            sched = Schedule(sync_hz, self.cfg.physics_hz)
+        inp: Input[Any] = Input(self.bus.subscriber(topic), deadline_s, sched)
+        self.inputs.append(inp)
+        return inp
+
+    def latest(self, inp: Input[M]) -> Latest[M]:
+        """The newest message of `inp`, its age [s] and whether it is past its deadline."""
+        age = inp.age(self._tick, self.cfg.clock == "lockstep")
+        return Latest(inp.msg, age, inp.msg is None or age > inp.deadline_s)
+
+    def publish(self, topic: Topic, msg: Message, sim_ns: int | None = None) -> None:
+        """Publish `msg` on `topic`, stamped with the current tick's sim time by default."""
+        pub = self._pubs.get(topic.suffix)
+        if pub is None:
+            pub = self._pubs[topic.suffix] = self.bus.publisher(topic)
+        pub.put(msg, self._tick.sim_ns if sim_ns is None else sim_ns)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    # -- the loop -------------------------------------------------------------------------
+
+    def run(self, max_ticks: int | None = None, install_signals: bool = True) -> int:
+        """Run until stopped (SIGINT/SIGTERM or `stop()`) or `max_ticks`; return 0."""
+        if install_signals and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: self._stop.set())
+        self.setup()
+        self._status = self.bus.publisher(status_topic(self.name))
+        self._status_msg = ServiceStatus(pid=os.getpid())
+        self._status_next = 0.0
+        self._rate_window: tuple[float, int] = (time.perf_counter(), 0)
+        self.bus.declare_token(self.name)
+        log.info("%s up (%s, %.1f Hz)", self.name, self.cfg.clock, self.cfg.rate_hz)
+        try:
+            if self.cfg.clock == "lockstep":
+                self._run_lockstep(max_ticks)
+            else:
+                self._run_realtime(max_ticks)
+        finally:
+            self.teardown()
+            log.info("%s down after %d ticks", self.name, self.ticks)
+        return 0
+
+    def _run_realtime(self, max_ticks: int | None) -> None:
+        clock = RateClock(self.cfg.rate_hz)
+        clock_in = self.bus.subscriber(CLOCK)
+        sim_ns = 0
+        while not self._stop.is_set() and (max_ticks is None or self.ticks < max_ticks):
+            clock.wait()
+            c = clock_in.try_recv()
+            if c is not None:
+                sim_ns = c.sim_ns
+            self._do_tick(Tick(self.ticks, sim_ns, time.time_ns(), -1), 1.0 / self.cfg.rate_hz)
+        self.overruns += clock.overruns
+
+    def _run_lockstep(self, max_ticks: int | None) -> None:
+        sched = Schedule(self.cfg.rate_hz, self.cfg.physics_hz)
+        clock_in: Subscriber[Clock] = self.bus.subscriber(CLOCK, mode="fifo", depth=4096)
+        ack_pub = self.bus.publisher(ack_topic(self.name))
+        ack = Ack()
+        while not self._stop.is_set() and (max_ticks is None or self.ticks < max_ticks):
+            c = clock_in.recv(timeout=0.05)
+            if c is None:
+                self._maybe_status()
+                continue
+            step = int(c.step)
+            if not sched.is_tick(step):
+                continue
+            tick = Tick(self.ticks, c.sim_ns, time.time_ns(), step)
+            self._wait_synced(tick, int(c.dt_ns))
+            self._do_tick(tick, None)
+            ack.step[...] = step
+            ack_pub.put(ack, c.sim_ns)
+
+    def _wait_synced(self, tick: Tick, dt_ns: int) -> None:
+        deadline = time.perf_counter() + self.cfg.lockstep_timeout_s
+        for inp in self.inputs:
+            if inp.sync is None:
+                continue
+            want = inp.sync.last_at_or_before(tick.step) * dt_ns
+            while inp.msg is None or inp.msg.sim_ns < want:
+                m = inp.sub.recv(timeout=max(0.0, deadline - time.perf_counter()))
+                if m is None:
+                    break
+                inp.msg = m
+
+    def _do_tick(self, tick: Tick, period: float | None) -> None:
+        self._tick = tick
+        for inp in self.inputs:
+            inp.poll()
+        self._stale_now = []
+        lockstep = period is None
+        for inp in self.inputs:
+            if inp.msg is None or inp.age(tick, lockstep) > inp.deadline_s:
+                inp.stale_ticks += 1
+                self._stale_now.append(inp.sub.topic.suffix)
+        if self._stale_now:
+            self.stale += 1
+        t0 = time.perf_counter()
+        self.step(tick)
+        if period is not None and time.perf_counter() - t0 > period:
+            self.overruns += 1
+        self.ticks += 1
+        self._maybe_status()
+
+    def _maybe_status(self) -> None:
+        now = time.perf_counter()
+        if now < self._status_next:
+            return
+        self._status_next = now + 1.0 / self.cfg.status_hz
+        t_prev, n_prev = self._rate_window
+        rate = (self.ticks - n_prev) / (now - t_prev) if now > t_prev else 0.0
+        self._rate_window = (now, self.ticks)
+        s = self._status_msg
+        s.ticks[...] = self.ticks
+        s.rate_hz[...] = rate
+        s.overruns[...] = self.overruns
+        s.bad_msgs[...] = sum(sum(i.sub.counters.bad.values()) for i in self.inputs)
+        s.lost_msgs[...] = sum(i.sub.counters.lost for i in self.inputs)
+        s.stale[...] = self.stale
+        s.detail[...] = self.detail().encode()[:256]
+        self._status.put(s, self._tick.sim_ns)

@@ -1,0 +1,223 @@
+"""`htd up PROFILE`: start each service of a launch profile as its own OS process.
+
+Services start in dependency order (`after`), each only once the ones it depends on
+show their liveliness token; a service that exits on its own is restarted with
+exponential backoff; Ctrl-C / SIGTERM stops everything in reverse order (SIGTERM, then
+SIGKILL after `stop_timeout_s`). Children get PR_SET_PDEATHSIG, so even a SIGKILL of the
+supervisor leaves no orphans.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import logging
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+from .bus import BusConfig, ZenohBus
+from .config import ConfigError, from_dict, load_toml, merge, parse_overrides
+
+log = logging.getLogger("htd.supervisor")
+
+
+@dataclass(frozen=True)
+class ServiceSpec:
+    name: str
+    kind: str
+    after: tuple[str, ...] = ()
+    restart: bool = True
+    config: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    clock: Literal["realtime", "lockstep"] = "realtime"
+    bus: BusConfig = field(default_factory=BusConfig)
+    start_timeout_s: float = 20.0
+    stop_timeout_s: float = 5.0
+    service: tuple[ServiceSpec, ...] = ()
+
+    def __post_init__(self) -> None:
+        names = [s.name for s in self.service]
+        dup = {n for n in names if names.count(n) > 1}
+        if dup:
+            raise ConfigError(f"service: duplicate names {sorted(dup)}")
+        for s in self.service:
+            for dep in s.after:
+                if dep not in names:
+                    raise ConfigError(
+                        f"service.{s.name}.after: {dep!r} is not a service; "
+                        f"valid: {', '.join(names)}"
+                    )
+
+    def order(self) -> list[ServiceSpec]:
+        """Services in dependency order (a cycle is a config error)."""
+        by_name = {s.name: s for s in self.service}
+        done: list[str] = []
+        visiting: set[str] = set()
+
+        def visit(n: str) -> None:
+            if n in done:
+                return
+            if n in visiting:
+                raise ConfigError(f"service.{n}.after: dependency cycle")
+            visiting.add(n)
+            for d in by_name[n].after:
+                visit(d)
+            visiting.discard(n)
+            done.append(n)
+
+        for s in self.service:
+            visit(s.name)
+        return [by_name[n] for n in done]
+
+    def resolved(self, spec: ServiceSpec) -> dict[str, Any]:
+        """The config a service gets: the profile's clock and bus, then its own keys."""
+        from .config import to_dict
+
+        base = {"clock": self.clock, "bus": to_dict(self.bus)}
+        return merge(base, spec.config)
+
+
+def load_profile(name_or_path: str, overrides: list[str] | None = None) -> Profile:
+    path = Path(name_or_path)
+    if not path.suffix:
+        path = Path(str(resources.files("htd") / "profiles" / f"{name_or_path}.toml"))
+        if not path.exists():
+            avail = sorted(p.stem for p in path.parent.glob("*.toml"))
+            raise ConfigError(f"no profile {name_or_path!r}; valid: {', '.join(avail)}")
+    data = merge(load_toml(path), parse_overrides(overrides or []))
+    data.setdefault("name", path.stem)
+    profile = from_dict(Profile, data)
+    _check_service_configs(profile)
+    return profile
+
+
+def _check_service_configs(profile: Profile) -> None:
+    """Build every service's config now, so a mistake stops `htd up` before any start."""
+    from htd.registry import service_class
+
+    for spec in profile.service:
+        cls = service_class(spec.kind)
+        from_dict(cls.config_type, profile.resolved(spec), prefix=f"service.{spec.name}.config.")
+
+
+def _pdeathsig() -> None:  # runs in the child between fork and exec
+    libc = ctypes.CDLL("libc.so.6", use_errno=True)
+    libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+@dataclass
+class Child:
+    spec: ServiceSpec
+    argv: list[str]
+    proc: subprocess.Popen[bytes] | None = None
+    restarts: int = 0
+    next_start: float = 0.0
+
+    def start(self) -> None:
+        self.proc = subprocess.Popen(self.argv, preexec_fn=_pdeathsig)
+        log.info("started %s (pid %d)", self.spec.name, self.proc.pid)
+
+
+class Supervisor:
+    def __init__(self, profile: Profile) -> None:
+        self.profile = profile
+        self.children: list[Child] = []
+        self._stop = False
+
+    def _argv(self, spec: ServiceSpec) -> list[str]:
+        cfg = json.dumps(self.profile.resolved(spec))
+        return [
+            sys.executable,
+            "-m",
+            "htd.cli",
+            "run",
+            spec.kind,
+            "--name",
+            spec.name,
+            "--config-json",
+            cfg,
+        ]
+
+    def up(self, duration: float | None = None) -> int:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: setattr(self, "_stop", True))
+        t_end = time.monotonic() + duration if duration else float("inf")
+        try:
+            with ZenohBus(self.profile.bus) as bus:
+                watcher = bus.watch_alive()
+                for spec in self.profile.order():
+                    if self._stop or not self._start_when_ready(spec, watcher):
+                        return 1 if not self._stop else 0
+                log.info(
+                    "profile %s up: %s",
+                    self.profile.name,
+                    ", ".join(c.spec.name for c in self.children),
+                )
+                while not self._stop and time.monotonic() < t_end:
+                    self._watch()
+                    time.sleep(0.05)
+        finally:
+            self.down()
+        return 0
+
+    def _start_when_ready(self, spec: ServiceSpec, watcher: Any) -> bool:
+        deadline = time.monotonic() + self.profile.start_timeout_s
+        while not set(spec.after) <= watcher.poll():
+            if self._stop or time.monotonic() > deadline:
+                missing = sorted(set(spec.after) - watcher.poll())
+                log.error(
+                    "%s: dependencies %s not alive after %.0f s",
+                    spec.name,
+                    missing,
+                    self.profile.start_timeout_s,
+                )
+                return False
+            time.sleep(0.02)
+        child = Child(spec, self._argv(spec))
+        child.start()
+        self.children.append(child)
+        return True
+
+    def _watch(self) -> None:
+        now = time.monotonic()
+        for c in self.children:
+            assert c.proc is not None
+            code = c.proc.poll()
+            if code is None:
+                continue
+            if not c.spec.restart:
+                continue
+            if c.next_start == 0.0:
+                delay = min(10.0, 0.5 * 2**c.restarts)
+                c.next_start = now + delay
+                log.warning("%s exited with %d; restart in %.1f s", c.spec.name, code, delay)
+            elif now >= c.next_start:
+                c.restarts += 1
+                c.next_start = 0.0
+                c.start()
+
+    def down(self) -> None:
+        live = [c for c in reversed(self.children) if c.proc and c.proc.poll() is None]
+        for c in live:
+            assert c.proc is not None
+            c.proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + self.profile.stop_timeout_s
+        for c in live:
+            assert c.proc is not None
+            try:
+                c.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not stop in time: SIGKILL", c.spec.name)
+                c.proc.kill()
+                c.proc.wait()
+        log.info("profile %s down", self.profile.name)

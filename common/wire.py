@@ -1,0 +1,310 @@
+"""The wire format: a fixed header followed by raw array bytes at aligned offsets.
+
+Layout of one message (all integers little-endian), see docs/wire-format.md:
+
+    offset  size  field
+    0       4     magic b"HTDM"
+    4       2     format version (uint16, = 1)
+    6       2     flags (uint16; 0 in version 1, bit 0 reserved for shared-memory pool refs)
+    8       8     schema hash (uint64, blake2b-8 of the message's canonical schema string)
+    16      8     sequence number (uint64, per publisher, starts at 0)
+    24      8     sim stamp in [ns] (int64)
+    32      8     wall stamp in [ns] (int64, time.time_ns() at send)
+    40      4     total size in [bytes] (uint32, header included)
+    44      4     number of dynamic dimensions D (uint32)
+    48      4*D   dynamic dimension values (uint32 each), in the schema's symbol order
+    then each field in declaration order, at offsets rounded up to ALIGN bytes
+
+A message type is a subclass of `Message` with `Field` class attributes; both ends derive
+the layout from that one definition. Decoding returns read-only numpy views on the buffer.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, ClassVar, Final, Self, TypeVar, overload
+
+import numpy as np
+
+MAGIC: Final = b"HTDM"
+VERSION: Final = 1
+ALIGN: Final = 16
+HEADER = struct.Struct("<4sHHQQqqII")
+HEADER_SIZE: Final = HEADER.size  # 48
+
+
+class WireError(ValueError):
+    """A buffer that is not a valid message of the expected type."""
+
+    reason: ClassVar[str] = "invalid"
+
+
+class BadMagic(WireError):
+    reason = "magic"
+
+
+class BadVersion(WireError):
+    reason = "version"
+
+
+class BadSchema(WireError):
+    reason = "schema"
+
+
+class BadSize(WireError):
+    reason = "size"
+
+
+def _align(n: int) -> int:
+    return (n + ALIGN - 1) // ALIGN * ALIGN
+
+
+Dim = int | str
+
+
+class Field:
+    """One array field: dtype (explicit little-endian numpy string) and shape.
+
+    A shape entry may be a symbol (str) whose value travels in the header, e.g.
+    ("H", "W", 3) for an image; symbols are shared between fields of one message.
+    """
+
+    def __init__(self, dtype: str, shape: tuple[Dim, ...] = (), doc: str = "") -> None:
+        dt = np.dtype(dtype)
+        if dt.byteorder == ">" or dt.hasobject:
+            raise TypeError(f"field dtype must be little-endian plain data, got {dtype!r}")
+        self.dtype = dt.newbyteorder("<") if dt.byteorder == "=" else dt
+        self.shape = tuple(shape)
+        self.doc = doc
+        self.name = ""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    @overload
+    def __get__(self, obj: None, owner: type) -> Field: ...
+    @overload
+    def __get__(self, obj: Message, owner: type) -> np.ndarray: ...
+    def __get__(self, obj: Message | None, owner: type) -> Field | np.ndarray:
+        if obj is None:
+            return self
+        return obj._values[self.name]
+
+    def spec(self) -> str:
+        dims = ",".join(str(d) for d in self.shape)
+        return f"{self.name}:{self.dtype.str}:[{dims}]"
+
+    def concrete_shape(self, dims: Mapping[str, int]) -> tuple[int, ...]:
+        return tuple(d if isinstance(d, int) else dims[d] for d in self.shape)
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Byte offsets of every field for one set of dynamic dimension values."""
+
+    dims: tuple[int, ...]
+    offsets: tuple[int, ...]
+    shapes: tuple[tuple[int, ...], ...]
+    size: int
+
+
+M = TypeVar("M", bound="Message")
+
+#: Every message type by schema hash, so a buffer can be identified from its header alone.
+REGISTRY: dict[int, type[Message]] = {}
+
+
+class Message:
+    """Base of every message type. Subclasses declare `Field` class attributes.
+
+    Header values travel with the instance: `seq`, `sim_ns`, `wall_ns` (set by the
+    publisher on send and by `decode` on receive).
+    """
+
+    FIELDS: ClassVar[tuple[Field, ...]] = ()
+    SYMBOLS: ClassVar[tuple[str, ...]] = ()
+    SCHEMA: ClassVar[str] = ""
+    SCHEMA_HASH: ClassVar[int] = 0
+    _layouts: ClassVar[dict[tuple[int, ...], Layout]]
+
+    __slots__ = ("_values", "seq", "sim_ns", "wall_ns")
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        fields = [v for v in vars(cls).values() if isinstance(v, Field)]
+        clash = {f.name for f in fields} & {"seq", "sim_ns", "wall_ns", "arrays", "dims"}
+        if clash:
+            raise TypeError(f"{cls.__name__}: field names {sorted(clash)} are reserved")
+        cls.FIELDS = tuple(fields)
+        symbols: list[str] = []
+        for f in fields:
+            for d in f.shape:
+                if isinstance(d, str) and d not in symbols:
+                    symbols.append(d)
+        cls.SYMBOLS = tuple(symbols)
+        cls.SCHEMA = f"{cls.__name__};" + ";".join(f.spec() for f in fields)
+        digest = hashlib.blake2b(cls.SCHEMA.encode(), digest_size=8).digest()
+        cls.SCHEMA_HASH = int.from_bytes(digest, "little")
+        cls._layouts = {}
+        other = REGISTRY.get(cls.SCHEMA_HASH)
+        if other is not None and other.SCHEMA != cls.SCHEMA:  # pragma: no cover
+            raise TypeError(f"schema hash collision between {other.__name__} and {cls.__name__}")
+        REGISTRY[cls.SCHEMA_HASH] = cls
+
+    def __init__(self, **values: Any) -> None:
+        names = {f.name for f in self.FIELDS}
+        unknown = set(values) - names
+        if unknown:
+            raise TypeError(
+                f"{type(self).__name__}: unknown field(s) {sorted(unknown)}; "
+                f"fields are {sorted(names)}"
+            )
+        self._values: dict[str, np.ndarray] = {}
+        for f in self.FIELDS:
+            if f.name in values:
+                arr = np.asarray(values[f.name], dtype=f.dtype)
+            elif self.SYMBOLS and any(isinstance(d, str) for d in f.shape):
+                raise TypeError(f"{type(self).__name__}.{f.name} has dynamic shape: pass it")
+            else:
+                arr = np.zeros(f.concrete_shape({}), dtype=f.dtype)
+            self._values[f.name] = arr
+        self.seq = 0
+        self.sim_ns = 0
+        self.wall_ns = 0
+
+    def __repr__(self) -> str:
+        parts = ", ".join(f"{k}={v.dtype}{list(v.shape)}" for k, v in self._values.items())
+        return f"{type(self).__name__}(seq={self.seq}, sim_ns={self.sim_ns}, {parts})"
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The field arrays by name (views, not copies)."""
+        return dict(self._values)
+
+    # -- layout -------------------------------------------------------------------------
+
+    @classmethod
+    def layout(cls, dims: tuple[int, ...] = ()) -> Layout:
+        """The byte layout for the given dynamic dimension values (cached)."""
+        lay = cls._layouts.get(dims)
+        if lay is not None:
+            return lay
+        if len(dims) != len(cls.SYMBOLS):
+            raise BadSize(f"{cls.__name__} needs {len(cls.SYMBOLS)} dims, got {len(dims)}")
+        named = dict(zip(cls.SYMBOLS, dims, strict=True))
+        pos = _align(HEADER_SIZE + 4 * len(dims))
+        offsets, shapes = [], []
+        for f in cls.FIELDS:
+            shape = f.concrete_shape(named)
+            offsets.append(pos)
+            shapes.append(shape)
+            pos = _align(pos + int(np.prod(shape, dtype=np.int64)) * f.dtype.itemsize)
+        lay = Layout(dims, tuple(offsets), tuple(shapes), pos)
+        if len(cls._layouts) < 64:
+            cls._layouts[dims] = lay
+        return lay
+
+    def dims(self) -> tuple[int, ...]:
+        """Values of the dynamic dimensions, read off the field arrays."""
+        if not self.SYMBOLS:
+            return ()
+        found: dict[str, int] = {}
+        for f in self.FIELDS:
+            arr = self._values[f.name]
+            if arr.ndim != len(f.shape):
+                raise ValueError(
+                    f"{type(self).__name__}.{f.name}: rank {arr.ndim}, schema shape {f.shape}"
+                )
+            for d, n in zip(f.shape, arr.shape, strict=True):
+                if isinstance(d, str) and found.setdefault(d, n) != n:
+                    raise ValueError(f"{type(self).__name__}: dim {d} is both {found[d]} and {n}")
+        return tuple(found[s] for s in self.SYMBOLS)
+
+    def nbytes(self) -> int:
+        """Encoded size in [bytes]."""
+        return self.layout(self.dims()).size
+
+    # -- encode / decode ----------------------------------------------------------------
+
+    def encode_into(self, buf: bytearray | memoryview, seq: int, sim_ns: int, wall_ns: int) -> int:
+        """Write this message into `buf` (at least `nbytes()` long); return the size.
+
+        One copy per field, straight into `buf`; no intermediate objects.
+        """
+        dims = self.dims()
+        lay = self.layout(dims)
+        HEADER.pack_into(
+            buf, 0, MAGIC, VERSION, 0, self.SCHEMA_HASH, seq, sim_ns, wall_ns, lay.size, len(dims)
+        )
+        if dims:
+            struct.pack_into(f"<{len(dims)}I", buf, HEADER_SIZE, *dims)
+        for f, off, shape in zip(self.FIELDS, lay.offsets, lay.shapes, strict=True):
+            arr = self._values[f.name]
+            if arr.shape != shape:
+                raise ValueError(
+                    f"{type(self).__name__}.{f.name}: shape {arr.shape}, schema {shape}"
+                )
+            dst = np.frombuffer(buf, dtype=f.dtype, count=arr.size, offset=off)
+            dst[...] = arr.reshape(-1)
+        return lay.size
+
+    def encode(self, seq: int = 0, sim_ns: int = 0, wall_ns: int = 0) -> bytes:
+        """Encode into a new bytes object (convenience; publishers reuse one buffer)."""
+        buf = bytearray(self.nbytes())
+        self.encode_into(buf, seq, sim_ns, wall_ns)
+        return bytes(buf)
+
+    @classmethod
+    def decode(cls, data: bytes | bytearray | memoryview) -> Self:
+        """Decode `data` into an instance whose fields are read-only views on `data`."""
+        magic, version, _flags, schema_hash, seq, sim_ns, wall_ns, size, ndims = read_header(data)
+        if schema_hash != cls.SCHEMA_HASH:
+            raise BadSchema(
+                f"schema hash {schema_hash:016x} is not {cls.__name__} ({cls.SCHEMA_HASH:016x})"
+            )
+        if ndims != len(cls.SYMBOLS) or len(data) < HEADER_SIZE + 4 * ndims:
+            raise BadSize(f"{cls.__name__}: {ndims} dims in header, schema has {len(cls.SYMBOLS)}")
+        dims = struct.unpack_from(f"<{ndims}I", data, HEADER_SIZE) if ndims else ()
+        lay = cls.layout(tuple(dims))
+        if size != lay.size or len(data) != lay.size:
+            raise BadSize(
+                f"{cls.__name__}: {len(data)} bytes (header says {size}), layout needs {lay.size}"
+            )
+        msg = cls.__new__(cls)
+        values: dict[str, np.ndarray] = {}
+        for f, off, shape in zip(cls.FIELDS, lay.offsets, lay.shapes, strict=True):
+            count = int(np.prod(shape, dtype=np.int64))
+            arr = np.frombuffer(data, dtype=f.dtype, count=count, offset=off).reshape(shape)
+            arr.flags.writeable = False
+            values[f.name] = arr
+        msg._values = values
+        msg.seq, msg.sim_ns, msg.wall_ns = seq, sim_ns, wall_ns
+        return msg
+
+
+def read_header(data: bytes | bytearray | memoryview) -> tuple[Any, ...]:
+    """Parse and check the fixed header; raise a `WireError` naming what is wrong."""
+    if len(data) < HEADER_SIZE:
+        raise BadSize(f"{len(data)} bytes is shorter than the {HEADER_SIZE}-byte header")
+    fields = HEADER.unpack_from(data, 0)
+    if fields[0] != MAGIC:
+        raise BadMagic(f"magic {fields[0]!r}, expected {MAGIC!r}")
+    if fields[1] != VERSION:
+        raise BadVersion(f"format version {fields[1]}, this build reads {VERSION}")
+    return fields
+
+
+def decode_any(data: bytes | bytearray | memoryview) -> Message:
+    """Decode a buffer of any registered message type, chosen by its schema hash."""
+    schema_hash = read_header(data)[3]
+    cls = REGISTRY.get(schema_hash)
+    if cls is None:
+        raise BadSchema(f"unknown schema hash {schema_hash:016x}")
+    return cls.decode(data)
+
+
+def text(arr: np.ndarray) -> str:
+    """A fixed-size bytes field (dtype 'S<n>') as a str."""
+    return bytes(arr.item()).decode("utf-8", "replace")

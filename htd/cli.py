@@ -1,0 +1,167 @@
+"""`htd`: the one command-line entry point. Subcommands import what they need lazily."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+from common.config import ConfigError
+
+EXIT_CONFIG = 2
+
+
+def _bus_cfg(args: argparse.Namespace) -> Any:
+    from common.bus import BusConfig
+    from common.config import from_dict, parse_overrides
+
+    data = parse_overrides(args.bus or [])
+    if args.robot:
+        data["robot"] = args.robot
+    return from_dict(BusConfig, data, prefix="bus.")
+
+
+def _add_bus_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot", default=None, help="robot name in keys (default g1)")
+    p.add_argument(
+        "--bus",
+        action="append",
+        metavar="KEY=VALUE",
+        help="bus setting, e.g. --bus rendezvous=tcp/127.0.0.1:7500 (repeatable)",
+    )
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from common.bus import ZenohBus
+    from common.config import from_dict, load_toml, merge, parse_overrides
+    from htd.registry import service_class
+
+    cls = service_class(args.kind)
+    data: dict[str, Any] = {}
+    if args.config:
+        data = load_toml(args.config)
+    if args.config_json:
+        data = merge(data, json.loads(args.config_json))
+    data = merge(data, parse_overrides(args.set or []))
+    bus_over = parse_overrides(args.bus or [])
+    if bus_over or args.robot:
+        data = merge(data, {"bus": {**bus_over, **({"robot": args.robot} if args.robot else {})}})
+    cfg = from_dict(cls.config_type, data)
+    with ZenohBus(cfg.bus) as bus:
+        return int(cls(cfg, bus, name=args.name).run(max_ticks=args.ticks))
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from common.supervisor import Supervisor, load_profile
+
+    profile = load_profile(args.profile, overrides=args.set or [])
+    return Supervisor(profile).up(duration=args.duration)
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    from htd import tools
+
+    return tools.list_all(_bus_cfg(args) if args.alive else None)
+
+
+def cmd_echo(args: argparse.Namespace) -> int:
+    from htd import tools
+
+    return tools.echo(_bus_cfg(args), args.key, args.count, args.duration, args.full)
+
+
+def cmd_hz(args: argparse.Namespace) -> int:
+    from htd import tools
+
+    return tools.hz(_bus_cfg(args), args.keys, args.window, args.duration)
+
+
+def cmd_ps(args: argparse.Namespace) -> int:
+    from htd import tools
+
+    return tools.ps(_bus_cfg(args), args.wait, args.json)
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    if args.what == "bus":
+        from htd.bench_bus import main as bench_bus
+
+        return bench_bus(args.json, args.round_trips)
+    raise ConfigError(f"bench: unknown benchmark {args.what!r}; valid: bus")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="htd", description="HTD runtime")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("run", help="run one service in this process")
+    p.add_argument("kind", help="service kind (see `htd list`)")
+    p.add_argument("--name", default=None, help="instance name (default: the kind)")
+    p.add_argument("--config", default=None, help="TOML file with the service's config")
+    p.add_argument("--config-json", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override")
+    p.add_argument("--ticks", type=int, default=None, help="stop after N ticks")
+    _add_bus_args(p)
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("up", help="start a launch profile under the supervisor")
+    p.add_argument("profile", help="profile name (htd/profiles/NAME.toml) or path")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="profile override")
+    p.add_argument("--duration", type=float, default=None, help="stop after N seconds")
+    p.set_defaults(func=cmd_up)
+
+    p = sub.add_parser("list", help="message types, topics and service kinds")
+    p.add_argument("--alive", action="store_true", help="also ask which services are up")
+    _add_bus_args(p)
+    p.set_defaults(func=cmd_list)
+
+    p = sub.add_parser("echo", help="print decoded messages on a key")
+    p.add_argument("key", help="key suffix under htd/<robot>/, e.g. state/joints; ** allowed")
+    p.add_argument("-n", "--count", type=int, default=None)
+    p.add_argument("--duration", type=float, default=None)
+    p.add_argument("--full", action="store_true", help="print whole arrays")
+    _add_bus_args(p)
+    p.set_defaults(func=cmd_echo)
+
+    p = sub.add_parser("hz", help="rate, jitter, age and dropped messages of keys")
+    p.add_argument("keys", nargs="+", help="key suffixes, e.g. camera/head_left")
+    p.add_argument("--window", type=float, default=1.0, help="report period [s]")
+    p.add_argument("--duration", type=float, default=None)
+    _add_bus_args(p)
+    p.set_defaults(func=cmd_hz)
+
+    p = sub.add_parser("ps", help="services alive, with rates and counters")
+    p.add_argument("--wait", type=float, default=1.5, help="listen this long [s]")
+    p.add_argument("--json", action="store_true")
+    _add_bus_args(p)
+    p.set_defaults(func=cmd_ps)
+
+    p = sub.add_parser("bench", help="benchmarks")
+    p.add_argument("what", help="bus")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--round-trips", type=int, default=2000)
+    p.set_defaults(func=cmd_bench)
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as e:
+        print(f"htd: config error: {e}", file=sys.stderr)
+        return EXIT_CONFIG
+    except KeyboardInterrupt:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,222 @@
+"""Introspection tools behind `htd list`, `htd echo`, `htd hz` and `htd ps`."""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from common.bus import BusConfig, ZenohBus
+from common.messages import TOPICS, ServiceStatus, topic_for
+from common.wire import REGISTRY, Message, WireError, decode_any, read_header, text
+
+
+def _stopper() -> list[bool]:
+    flag = [False]
+
+    def handler(*_: object) -> None:
+        flag[0] = True
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return flag
+
+
+def list_all(bus_cfg: BusConfig | None) -> int:
+    from htd.registry import SERVICES
+
+    print("topics (htd/<robot>/...):")
+    for t in TOPICS:
+        fields = ", ".join(f"{f.name}:{f.dtype.str}{list(f.shape)}" for f in t.type.FIELDS)
+        print(f"  {t.suffix:24s} {t.type.__name__:14s} {fields}")
+    print("  ack/<service>            Ack            (lockstep answers)")
+    print("  status/<service>         ServiceStatus  (about 1 Hz)")
+    print("message types:")
+    for cls in sorted(set(REGISTRY.values()), key=lambda c: c.__name__):
+        print(f"  {cls.__name__:14s} schema {cls.SCHEMA_HASH:016x}")
+    print("service kinds:")
+    for kind, path in sorted(SERVICES.items()):
+        print(f"  {kind:14s} {path}")
+    if bus_cfg is not None:
+        with ZenohBus(bus_cfg) as bus:
+            print("alive:", ", ".join(sorted(bus.alive())) or "(none)")
+    return 0
+
+
+def _fmt_array(name: str, arr: np.ndarray, full: bool) -> str:
+    if arr.dtype.kind == "S":
+        return f"  {name}: {text(arr)!r}"
+    if arr.size <= 16 or full:
+        with np.printoptions(precision=4, suppress=True, threshold=sys.maxsize if full else 1000):
+            return f"  {name} {arr.dtype}{list(arr.shape)}: {arr}"
+    a = arr.astype(np.float64)
+    return (
+        f"  {name} {arr.dtype}{list(arr.shape)}: min {a.min():.4g} max {a.max():.4g} "
+        f"mean {a.mean():.4g} nonzero {int(np.count_nonzero(a))}"
+    )
+
+
+def format_message(key: str, msg: Message, full: bool = False) -> str:
+    now = time.time_ns()
+    lines = [
+        f"{key} {type(msg).__name__} seq={msg.seq} sim={msg.sim_ns / 1e9:.4f}s "
+        f"age={(now - msg.wall_ns) / 1e6:.2f}ms"
+    ]
+    lines += [_fmt_array(k, v, full) for k, v in msg.arrays().items()]
+    return "\n".join(lines)
+
+
+def echo(
+    bus_cfg: BusConfig, key: str, count: int | None, duration: float | None, full: bool
+) -> int:
+    import services.demo.service  # noqa: F401  (registers the demo message types)
+
+    stop = _stopper()
+    n = 0
+    t_end = time.monotonic() + duration if duration else float("inf")
+    with ZenohBus(bus_cfg) as bus:
+        sub = bus.raw_subscriber(f"htd/{bus_cfg.robot}/{key}")
+        while not stop[0] and time.monotonic() < t_end and (count is None or n < count):
+            got = sub.try_recv()
+            if got is None:
+                time.sleep(0.002)
+                continue
+            suffix, data = got
+            try:
+                msg = decode_any(data)
+            except WireError as e:
+                print(f"{suffix}: undecodable ({e.reason}): {e}")
+                continue
+            print(format_message(suffix, msg, full), flush=True)
+            n += 1
+    return 0
+
+
+@dataclass
+class KeyStats:
+    """Arrival statistics of one key over a window."""
+
+    arrivals: list[float] = field(default_factory=list)  # wall [s]
+    ages: list[float] = field(default_factory=list)  # receive - send [s]
+    last_seq: int | None = None
+    dropped: int = 0
+    bad: int = 0
+    total: int = 0
+
+    def add(self, t: float, data: bytes) -> None:
+        self.total += 1
+        try:
+            hdr = read_header(data)
+        except WireError:
+            self.bad += 1
+            return
+        seq, wall_ns = hdr[4], hdr[6]
+        if self.last_seq is not None and seq > self.last_seq + 1:
+            self.dropped += seq - self.last_seq - 1
+        self.last_seq = seq
+        self.arrivals.append(t)
+        self.ages.append(t - wall_ns / 1e9)
+
+    def report(self, window: float) -> dict[str, Any]:
+        dt = np.diff(self.arrivals) if len(self.arrivals) > 1 else np.zeros(0)
+        out = {
+            "rate_hz": len(self.arrivals) / window,
+            "jitter_ms": float(dt.std() * 1e3) if dt.size else float("nan"),
+            "age_ms": float(np.mean(self.ages) * 1e3) if self.ages else float("nan"),
+            "dropped": self.dropped,
+            "bad": self.bad,
+        }
+        self.arrivals.clear()
+        self.ages.clear()
+        return out
+
+
+def hz(bus_cfg: BusConfig, keys: list[str], window: float, duration: float | None) -> int:
+    stop = _stopper()
+    t_end = time.monotonic() + duration if duration else float("inf")
+    stats = {k: KeyStats() for k in keys}
+    with ZenohBus(bus_cfg) as bus:
+        subs = {k: bus.raw_subscriber(f"htd/{bus_cfg.robot}/{k}") for k in keys}
+        next_report = time.monotonic() + window
+        while not stop[0] and time.monotonic() < t_end:
+            idle = True
+            for k, sub in subs.items():
+                while (got := sub.try_recv()) is not None:
+                    stats[k].add(time.time(), got[1])
+                    idle = False
+            if time.monotonic() >= next_report:
+                next_report += window
+                for k, s in stats.items():
+                    r = s.report(window)
+                    print(
+                        f"{k:24s} {r['rate_hz']:8.1f} Hz  jitter {r['jitter_ms']:6.2f} ms  "
+                        f"age {r['age_ms']:6.2f} ms  dropped {r['dropped']}  bad {r['bad']}",
+                        flush=True,
+                    )
+            if idle:
+                time.sleep(0.0005)
+    return 0
+
+
+def ps_snapshot(bus: ZenohBus, wait: float) -> dict[str, dict[str, Any]]:
+    """Services by name: alive (liveliness) merged with their newest status message."""
+    watcher = bus.watch_alive()
+    sub = bus.raw_subscriber(f"htd/{bus.cfg.robot}/status/*")
+    status: dict[str, ServiceStatus] = {}
+    t_end = time.monotonic() + wait
+    while time.monotonic() < t_end:
+        watcher.poll()
+        while (got := sub.try_recv()) is not None:
+            suffix, data = got
+            t = topic_for(suffix)
+            try:
+                if t is not None:
+                    status[suffix.split("/", 1)[1]] = ServiceStatus.decode(data)
+            except WireError:
+                pass
+        time.sleep(0.01)
+    alive = watcher.poll() | bus.alive(timeout=0.5)
+    out: dict[str, dict[str, Any]] = {}
+    for name in sorted(alive | set(status)):
+        row: dict[str, Any] = {"alive": name in alive}
+        s = status.get(name)
+        if s is not None:
+            row.update(
+                pid=int(s.pid),
+                ticks=int(s.ticks),
+                rate_hz=round(float(s.rate_hz), 1),
+                overruns=int(s.overruns),
+                bad=int(s.bad_msgs),
+                lost=int(s.lost_msgs),
+                stale=int(s.stale),
+                detail=text(s.detail),
+            )
+        out[name] = row
+    return out
+
+
+def ps(bus_cfg: BusConfig, wait: float, as_json: bool) -> int:
+    with ZenohBus(bus_cfg) as bus:
+        rows = ps_snapshot(bus, wait)
+    if as_json:
+        print(json.dumps(rows))
+        return 0
+    print(
+        f"{'service':14s} {'alive':5s} {'pid':>7s} {'rate':>7s} {'ticks':>8s} {'over':>5s} "
+        f"{'bad':>5s} {'lost':>5s} {'stale':>6s}  detail"
+    )
+    for name, r in rows.items():
+        print(
+            f"{name:14s} {'yes' if r['alive'] else 'NO':5s} {r.get('pid', ''):>7} "
+            f"{r.get('rate_hz', ''):>7} {r.get('ticks', ''):>8} {r.get('overruns', ''):>5} "
+            f"{r.get('bad', ''):>5} {r.get('lost', ''):>5} {r.get('stale', ''):>6}  "
+            f"{r.get('detail', '')}"
+        )
+    if not rows:
+        print("(no services)")
+    return 0

@@ -1,0 +1,1 @@
+"""Demo services: a talker and a listener, to see the bus work."""
