@@ -1,0 +1,108 @@
+"""Benchmark of the sim core on the insert_t scene, in one process.
+
+    python -m services.sim.bench --json
+
+Measures (free-base robot holding its default pose under PD; it may topple, and is reset
+when it has fallen, so floor contacts are part of the load):
+- physics_rtf: simulated / wall time, sensors off;
+- physics_tactile_rtf: the same with all sensors on and `state()` (tactile counts, hand
+  forces) read after every step; step_us_p50/p99 are per step of this loop, [us];
+- camera_fps: frames per second of each camera while all four render every frame, 160x120.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from typing import Any
+
+
+def _physics_loop(sim: Any, seconds: float, read_state: bool) -> tuple[float, list[float]]:
+    """Step for about `seconds` of wall time; returns (real-time factor, per-step [us])."""
+    import numpy as np
+
+    from common import robot
+
+    lower, upper = np.array(robot.DEFAULT_POSE[:15]), np.array(robot.DEFAULT_POSE[15:])
+    sim.reset(0)
+    steps, per_step = 0, []
+    start = time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        t0 = time.perf_counter()
+        if steps % 4 == 0:
+            sim.set_targets(lower=lower, upper=upper)
+        ok = sim.step()
+        if read_state:
+            state = sim.state()
+            ok = ok and not state.fallen
+        per_step.append((time.perf_counter() - t0) * 1e6)
+        steps += 1
+        if not ok or sim.data.qpos[2] < 0.3:
+            sim.reset(steps)
+    wall = time.perf_counter() - start
+    return steps * sim.dt / wall, per_step
+
+
+def _camera_loop(sim: Any, seconds: float) -> float:
+    sim.reset(0)
+    sim.render_all()  # warm-up: GL context, textures
+    frames = 0
+    start = time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        sim.step()
+        sim.render_all()
+        frames += 1
+    return frames / (time.perf_counter() - start)
+
+
+def run_bench(seconds_budget: float = 30.0) -> dict[str, Any]:
+    """Run the benchmark in about `seconds_budget` [s] (plus model build); returns the numbers.
+
+    Rendering needs MUJOCO_GL (e.g. "egl") set before mujoco is first imported.
+    """
+    import mujoco
+    import numpy as np
+
+    from .model import CAMERAS
+    from .physics import Physics, PhysicsConfig
+
+    sim = Physics(PhysicsConfig(task="insert_t"))
+    share = max(seconds_budget, 1.0) / 3
+    try:
+        sim.model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+        rtf, _ = _physics_loop(sim, share, read_state=False)
+        sim.model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+        rtf_touch, per_step = _physics_loop(sim, share, read_state=True)
+        fps = _camera_loop(sim, share)
+        state = sim.state()
+    finally:
+        sim.close()
+    return {
+        "physics_rtf": round(rtf, 2),
+        "physics_tactile_rtf": round(rtf_touch, 2),
+        "camera_fps": {name: round(fps, 1) for name in CAMERAS},
+        "tactile_dims": [int(state.tactile_left.size), int(state.tactile_right.size)],
+        "hand_force_dims": [int(state.hand_force_left.size), int(state.hand_force_right.size)],
+        "step_us_p50": round(float(np.percentile(per_step, 50)), 1),
+        "step_us_p99": round(float(np.percentile(per_step, 99)), 1),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description="Benchmark the HTD sim core (insert_t).")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--seconds", type=float, default=30.0, help="time budget [s]")
+    args = parser.parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    result = run_bench(args.seconds)
+    if args.json:
+        print(json.dumps(result))
+        return
+    for key, value in result.items():
+        print(f"{key:>20}: {value}")
+
+
+if __name__ == "__main__":
+    main()
