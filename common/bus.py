@@ -7,8 +7,10 @@
   Multi-host: set `connect` to a zenoh router's endpoint (and `multicast` if wanted).
 - Inputs never block a loop: a subscriber is a zenoh RingChannel(1) ("latest") or a
   FifoChannel ("fifo") read with `try_recv`; no work runs inside zenoh callbacks.
-- Payloads over `shm_threshold` bytes go through zenoh shared memory: the message is
-  encoded into a reused buffer and copied once into a shared-memory chunk.
+- Payloads of at least `shm_threshold` bytes go through zenoh shared memory between
+  processes of one host (zenoh's transport optimisation copies them into its pool in
+  Rust; measured here, the Python `ZShmMut.__setitem__` path is ~10x slower than that).
+  The message is encoded once into the publisher's reused buffer.
 - A buffer that does not decode is dropped and counted, with one log line per key and
   reason; it never raises into the loop.
 """
@@ -28,7 +30,7 @@ import zenoh
 from .config import ConfigError
 from .messages import SERVICE_TOKEN_GROUP, Topic
 from .robot import ROBOT
-from .wire import Message, WireError
+from .wire import Encoder, Message, WireError
 
 log = logging.getLogger("htd.bus")
 
@@ -48,7 +50,7 @@ class BusConfig:
     listen: tuple[str, ...] = ()  # extra listen endpoints
     multicast: bool = False  # multicast scouting (LAN discovery); off keeps traffic local
     shm: bool = True
-    shm_pool_mib: int = 64
+    shm_pool_mib: int = 32
     shm_threshold: int = 3072  # payloads of at least this many bytes use shared memory
     lease_ms: int = 1000  # a hung peer's liveliness token drops after this
 
@@ -100,6 +102,14 @@ class BusConfig:
         c.insert_json5("connect/retry", retry)
         c.insert_json5("transport/link/tx/lease", str(self.lease_ms))
         c.insert_json5("transport/shared_memory/enabled", json.dumps(self.shm))
+        if self.shm:
+            c.insert_json5("transport/shared_memory/mode", '"init"')
+            opt = {
+                "enabled": True,
+                "pool_size": self.shm_pool_mib * 1024 * 1024,
+                "message_size_threshold": self.shm_threshold,
+            }
+            c.insert_json5("transport/shared_memory/transport_optimization", json.dumps(opt))
         return c
 
 
@@ -133,19 +143,16 @@ class Publisher(Generic[M]):
         self.key = key
         self._send = send
         self._close = close
-        self._buf = bytearray(0)
+        self._enc = Encoder()
         self.seq = 0
 
     def put(self, msg: M, sim_ns: int, wall_ns: int | None = None) -> None:
         """Send `msg` stamped with `sim_ns` (and `wall_ns`, default now) [ns]."""
-        n = msg.nbytes()
-        if len(self._buf) != n:
-            self._buf = bytearray(n)
         wall = time.time_ns() if wall_ns is None else wall_ns
-        msg.encode_into(self._buf, self.seq, sim_ns, wall)
+        self._enc.encode(msg, self.seq, sim_ns, wall)
         msg.seq, msg.sim_ns, msg.wall_ns = self.seq, sim_ns, wall
         self.seq += 1
-        self._send(self._buf)
+        self._send(self._enc.buf)  # type: ignore[arg-type]
 
     def close(self) -> None:
         self._close()
@@ -229,13 +236,26 @@ class ZenohSource:
             zenoh.handlers.RingChannel(1) if mode == "latest" else zenoh.handlers.FifoChannel(depth)
         )
         self._sub = session.declare_subscriber(key, handler)
+        self.shm_received = 0  # buffers that arrived in zenoh shared memory
 
     def try_recv(self) -> bytes | None:
         sample = self._sub.try_recv()
-        return None if sample is None else sample.payload.to_bytes()
+        if sample is None:
+            return None
+        payload = sample.payload
+        if len(payload) >= 3072 and _is_shm(payload):
+            self.shm_received += 1
+        return payload.to_bytes()
 
     def close(self) -> None:
         self._sub.undeclare()
+
+
+def _is_shm(payload: zenoh.ZBytes) -> bool:
+    try:
+        return payload.as_shm() is not None
+    except zenoh.ZError:
+        return False
 
 
 class RawSubscriber:
@@ -265,15 +285,7 @@ class ZenohBus:
             self.session = zenoh.open(self.cfg.zenoh_config())
         except zenoh.ZError as e:
             raise ConfigError(f"bus: zenoh could not open a session: {e}") from e
-        self._shm: Any = None
-        if self.cfg.shm:
-            from zenoh import shm
-
-            self._shm_mod = shm
-            self._shm = shm.ShmProvider.default_backend(self.cfg.shm_pool_mib * 1024 * 1024)
-            self._policy = shm.BlockOn(shm.GarbageCollect())
         self._tokens: list[zenoh.LivelinessToken] = []
-        self.shm_sent = 0
 
     def __enter__(self) -> ZenohBus:
         return self
@@ -281,22 +293,10 @@ class ZenohBus:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def payload(self, buf: bytearray) -> Any:
-        """What to hand to zenoh for `buf`: a shared-memory chunk when large enough."""
-        if self._shm is not None and len(buf) >= self.cfg.shm_threshold:
-            try:
-                chunk = self._shm.alloc(len(buf), self._policy)
-            except zenoh.ZError:
-                return buf
-            chunk[0 : len(buf)] = buf
-            self.shm_sent += 1
-            return chunk
-        return buf
-
     def publisher(self, topic: Topic) -> Publisher[Any]:
         key = key_of(self.cfg.robot, topic)
         pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-        return Publisher(key, topic, lambda buf: pub.put(self.payload(buf)), pub.undeclare)
+        return Publisher(key, topic, pub.put, pub.undeclare)
 
     def subscriber(
         self, topic: Topic, mode: Literal["latest", "fifo"] = "latest", depth: int = 256

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import time
 from fractions import Fraction
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
-from .messages import Ack, Clock, Topic, ack_topic
+from .messages import CLOCK, Ack, Clock, Topic, ack_topic
 
 
 class Schedule:
@@ -85,26 +85,34 @@ class LockstepDriver:
 
     def __init__(
         self,
-        bus: object,
+        bus: Any,
         physics_hz: int,
         required: dict[str, float],
         timeout_s: float = 1.0,
         clock_topic: Topic | None = None,
     ) -> None:
-        from .messages import CLOCK
-
         self.physics_hz = physics_hz
         self.dt_ns = 1_000_000_000 // physics_hz
         self.timeout_s = timeout_s
-        self._clock = bus.publisher(clock_topic or CLOCK)  # type: ignore[attr-defined]
+        self._bus = bus
+        self._clock = bus.publisher(clock_topic or CLOCK)
         self._schedules = {n: Schedule(r, physics_hz) for n, r in required.items()}
-        self._acks = {
-            n: bus.subscriber(ack_topic(n), mode="fifo")  # type: ignore[attr-defined]
-            for n in required
-        }
+        self._acks = {n: bus.subscriber(ack_topic(n), mode="fifo") for n in required}
         self._answered: dict[str, int] = {n: -1 for n in required}
         self.timeouts: dict[str, int] = {n: 0 for n in required}
         self._msg = Clock()
+
+    def wait_for_services(self, timeout_s: float = 30.0, settle_s: float = 0.3) -> set[str]:
+        """Wait until every required service shows its liveliness token; return the
+        missing ones. `settle_s` then lets the services' own subscriber declarations
+        reach each other (zenoh propagates them per link, the token only to us)."""
+        deadline = time.monotonic() + timeout_s
+        missing = set(self._schedules)
+        while missing and time.monotonic() < deadline:
+            missing -= self._bus.alive(timeout=0.2)
+        if not missing:
+            time.sleep(settle_s)
+        return missing
 
     def due(self, step: int) -> list[str]:
         return [n for n, s in self._schedules.items() if s.is_tick(step)]

@@ -171,6 +171,11 @@ class Service(Generic[C]):
         self._status_msg = ServiceStatus(pid=os.getpid())
         self._status_next = 0.0
         self._rate_window: tuple[float, int] = (time.perf_counter(), 0)
+        lockstep = self.cfg.clock == "lockstep"
+        # every subscriber exists before the token: whoever sees the token can rely on them
+        self._clock_in: Subscriber[Clock] = self.bus.subscriber(
+            CLOCK, mode="fifo" if lockstep else "latest", depth=4096
+        )
         self.bus.declare_token(self.name)
         log.info("%s up (%s, %.1f Hz)", self.name, self.cfg.clock, self.cfg.rate_hz)
         try:
@@ -185,19 +190,19 @@ class Service(Generic[C]):
 
     def _run_realtime(self, max_ticks: int | None) -> None:
         clock = RateClock(self.cfg.rate_hz)
-        clock_in = self.bus.subscriber(CLOCK)
+        clock_in = self._clock_in
         sim_ns = 0
         while not self._stop.is_set() and (max_ticks is None or self.ticks < max_ticks):
             clock.wait()
             c = clock_in.try_recv()
             if c is not None:
                 sim_ns = c.sim_ns
-            self._do_tick(Tick(self.ticks, sim_ns, time.time_ns(), -1), 1.0 / self.cfg.rate_hz)
+            self.run_tick(Tick(self.ticks, sim_ns, time.time_ns(), -1), 1.0 / self.cfg.rate_hz)
         self.overruns += clock.overruns
 
     def _run_lockstep(self, max_ticks: int | None) -> None:
         sched = Schedule(self.cfg.rate_hz, self.cfg.physics_hz)
-        clock_in: Subscriber[Clock] = self.bus.subscriber(CLOCK, mode="fifo", depth=4096)
+        clock_in = self._clock_in
         ack_pub = self.bus.publisher(ack_topic(self.name))
         ack = Ack()
         while not self._stop.is_set() and (max_ticks is None or self.ticks < max_ticks):
@@ -210,7 +215,7 @@ class Service(Generic[C]):
                 continue
             tick = Tick(self.ticks, c.sim_ns, time.time_ns(), step)
             self._wait_synced(tick, int(c.dt_ns))
-            self._do_tick(tick, None)
+            self.run_tick(tick, None)
             ack.step[...] = step
             ack_pub.put(ack, c.sim_ns)
 
@@ -226,7 +231,10 @@ class Service(Generic[C]):
                     break
                 inp.msg = m
 
-    def _do_tick(self, tick: Tick, period: float | None) -> None:
+    def run_tick(self, tick: Tick, period: float | None) -> None:
+        """One tick: poll inputs, mark stale ones, call `step`. `period` [s] is None in
+        lockstep (ages in sim time) and the tick period in realtime (ages in wall time).
+        Public so that tests can drive a service tick by tick, without a clock."""
         self._tick = tick
         for inp in self.inputs:
             inp.poll()
@@ -246,6 +254,8 @@ class Service(Generic[C]):
         self._maybe_status()
 
     def _maybe_status(self) -> None:
+        if not hasattr(self, "_status"):
+            return
         now = time.perf_counter()
         if now < self._status_next:
             return

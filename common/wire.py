@@ -25,7 +25,7 @@ import hashlib
 import struct
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, ClassVar, Final, Self, TypeVar, overload
+from typing import Any, ClassVar, Final, NamedTuple, Self, TypeVar, overload
 
 import numpy as np
 
@@ -101,13 +101,20 @@ class Field:
         return tuple(d if isinstance(d, int) else dims[d] for d in self.shape)
 
 
+class FieldSlot(NamedTuple):
+    name: str
+    dtype: np.dtype[Any]
+    shape: tuple[int, ...]
+    offset: int
+    count: int
+
+
 @dataclass(frozen=True)
 class Layout:
     """Byte offsets of every field for one set of dynamic dimension values."""
 
     dims: tuple[int, ...]
-    offsets: tuple[int, ...]
-    shapes: tuple[tuple[int, ...], ...]
+    slots: tuple[FieldSlot, ...]
     size: int
 
 
@@ -195,13 +202,15 @@ class Message:
             raise BadSize(f"{cls.__name__} needs {len(cls.SYMBOLS)} dims, got {len(dims)}")
         named = dict(zip(cls.SYMBOLS, dims, strict=True))
         pos = _align(HEADER_SIZE + 4 * len(dims))
-        offsets, shapes = [], []
+        slots = []
         for f in cls.FIELDS:
             shape = f.concrete_shape(named)
-            offsets.append(pos)
-            shapes.append(shape)
-            pos = _align(pos + int(np.prod(shape, dtype=np.int64)) * f.dtype.itemsize)
-        lay = Layout(dims, tuple(offsets), tuple(shapes), pos)
+            count = 1
+            for n in shape:
+                count *= n
+            slots.append(FieldSlot(f.name, f.dtype, shape, pos, count))
+            pos = _align(pos + count * f.dtype.itemsize)
+        lay = Layout(dims, tuple(slots), pos)
         if len(cls._layouts) < 64:
             cls._layouts[dims] = lay
         return lay
@@ -229,26 +238,8 @@ class Message:
     # -- encode / decode ----------------------------------------------------------------
 
     def encode_into(self, buf: bytearray | memoryview, seq: int, sim_ns: int, wall_ns: int) -> int:
-        """Write this message into `buf` (at least `nbytes()` long); return the size.
-
-        One copy per field, straight into `buf`; no intermediate objects.
-        """
-        dims = self.dims()
-        lay = self.layout(dims)
-        HEADER.pack_into(
-            buf, 0, MAGIC, VERSION, 0, self.SCHEMA_HASH, seq, sim_ns, wall_ns, lay.size, len(dims)
-        )
-        if dims:
-            struct.pack_into(f"<{len(dims)}I", buf, HEADER_SIZE, *dims)
-        for f, off, shape in zip(self.FIELDS, lay.offsets, lay.shapes, strict=True):
-            arr = self._values[f.name]
-            if arr.shape != shape:
-                raise ValueError(
-                    f"{type(self).__name__}.{f.name}: shape {arr.shape}, schema {shape}"
-                )
-            dst = np.frombuffer(buf, dtype=f.dtype, count=arr.size, offset=off)
-            dst[...] = arr.reshape(-1)
-        return lay.size
+        """Write this message into `buf` (at least `nbytes()` long); return the size."""
+        return Encoder(buf).encode(self, seq, sim_ns, wall_ns)
 
     def encode(self, seq: int = 0, sim_ns: int = 0, wall_ns: int = 0) -> bytes:
         """Encode into a new bytes object (convenience; publishers reuse one buffer)."""
@@ -267,21 +258,80 @@ class Message:
         if ndims != len(cls.SYMBOLS) or len(data) < HEADER_SIZE + 4 * ndims:
             raise BadSize(f"{cls.__name__}: {ndims} dims in header, schema has {len(cls.SYMBOLS)}")
         dims = struct.unpack_from(f"<{ndims}I", data, HEADER_SIZE) if ndims else ()
-        lay = cls.layout(tuple(dims))
+        lay = cls._layouts.get(dims) or cls.layout(dims)
         if size != lay.size or len(data) != lay.size:
             raise BadSize(
                 f"{cls.__name__}: {len(data)} bytes (header says {size}), layout needs {lay.size}"
             )
         msg = cls.__new__(cls)
         values: dict[str, np.ndarray] = {}
-        for f, off, shape in zip(cls.FIELDS, lay.offsets, lay.shapes, strict=True):
-            count = int(np.prod(shape, dtype=np.int64))
-            arr = np.frombuffer(data, dtype=f.dtype, count=count, offset=off).reshape(shape)
-            arr.flags.writeable = False
-            values[f.name] = arr
+        for name, dtype, shape, off, count in lay.slots:
+            arr = np.frombuffer(data, dtype, count, off)
+            if len(shape) != 1:
+                arr = arr.reshape(shape)
+            if arr.flags.writeable:  # a bytearray or writable memoryview was passed
+                arr.flags.writeable = False
+            values[name] = arr
         msg._values = values
         msg.seq, msg.sim_ns, msg.wall_ns = seq, sim_ns, wall_ns
         return msg
+
+
+class Encoder:
+    """Encodes messages into one reused buffer through field views made once per layout.
+
+    One copy per field, straight into the buffer; publishers keep one Encoder each.
+    """
+
+    def __init__(self, buf: bytearray | memoryview | None = None) -> None:
+        self.buf: bytearray | memoryview = bytearray(0) if buf is None else buf
+        self._key: tuple[type[Message], tuple[int, ...]] | None = None
+        self._views: list[np.ndarray] = []
+        self._names: list[str] = []
+        self._layout: Layout | None = None
+        self._owned = buf is None
+
+    def _prepare(self, cls: type[Message], dims: tuple[int, ...]) -> Layout:
+        lay = cls.layout(dims)
+        if self._owned and len(self.buf) != lay.size:
+            self.buf = bytearray(lay.size)
+        elif len(self.buf) < lay.size:
+            raise BadSize(f"{cls.__name__}: buffer of {len(self.buf)} bytes, needs {lay.size}")
+        self._views = [
+            np.frombuffer(self.buf, s.dtype, s.count, s.offset).reshape(s.shape) for s in lay.slots
+        ]
+        self._names = [s.name for s in lay.slots]
+        self._key, self._layout = (cls, dims), lay
+        if dims:
+            struct.pack_into(f"<{len(dims)}I", self.buf, HEADER_SIZE, *dims)
+        return lay
+
+    def encode(self, msg: Message, seq: int, sim_ns: int, wall_ns: int) -> int:
+        cls = type(msg)
+        dims = msg.dims() if cls.SYMBOLS else ()
+        lay = self._layout
+        if self._key != (cls, dims) or lay is None:
+            lay = self._prepare(cls, dims)
+        HEADER.pack_into(
+            self.buf,
+            0,
+            MAGIC,
+            VERSION,
+            0,
+            cls.SCHEMA_HASH,
+            seq,
+            sim_ns,
+            wall_ns,
+            lay.size,
+            len(dims),
+        )
+        values = msg._values
+        for name, view in zip(self._names, self._views, strict=True):
+            arr = values[name]
+            if arr.shape != view.shape:
+                raise ValueError(f"{cls.__name__}.{name}: shape {arr.shape}, schema {view.shape}")
+            view[...] = arr
+        return lay.size
 
 
 def read_header(data: bytes | bytearray | memoryview) -> tuple[Any, ...]:

@@ -15,6 +15,13 @@ SERVICES: dict[str, str] = {
 
 
 def service_class(kind: str) -> Any:
+    """The Service class of a kind name, or of a "package.module:Class" path."""
+    if ":" in kind:
+        module, _, cls = kind.partition(":")
+        try:
+            return getattr(importlib.import_module(module), cls)
+        except (ImportError, AttributeError) as e:
+            raise ConfigError(f"service {kind!r} cannot be imported: {e}") from e
     try:
         path = SERVICES[kind]
     except KeyError:

@@ -4,3 +4,52 @@ import os
 
 # Offscreen rendering for the sim tests (mujoco reads this when first imported).
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+import socket  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Iterator  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import pytest  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def rendezvous() -> str:
+    """A loopback rendezvous endpoint of this test's own, so tests never see each other."""
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+@pytest.fixture
+def procs() -> Iterator[list[subprocess.Popen[bytes]]]:
+    """Processes a test starts; all killed at the end."""
+    started: list[subprocess.Popen[bytes]] = []
+    yield started
+    for p in started:
+        if p.poll() is None:
+            p.kill()
+        p.wait(timeout=10)
+
+
+def htd_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "htd.cli", *args]
+
+
+def wait_for(pred, timeout: float = 10.0, period: float = 0.02):  # type: ignore[no-untyped-def]
+    """Poll `pred` until it returns a truthy value or `timeout` [s] passes."""
+    deadline = time.monotonic() + timeout
+    while True:
+        v = pred()
+        if v or time.monotonic() > deadline:
+            return v
+        time.sleep(period)

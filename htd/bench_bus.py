@@ -1,0 +1,201 @@
+"""`htd bench bus`: two-process ping-pong, raw zenoh-python against the project's bus.
+
+For each payload size the pinger sends, the echo process answers, and the round trip
+is timed. Raw: bytes through a plain zenoh publisher on the same session (same config,
+congestion control BLOCK like the bus), the receiver does `np.frombuffer`. HTD: the
+project's message types through `Publisher`/`Subscriber` (encode into a reused buffer,
+shared memory for large payloads, decode into read-only views); the echo re-publishes
+the decoded message, so encode and decode are paid on both sides. Raw and HTD alternate
+in blocks so that machine noise hits both alike.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+from typing import Any, Final
+
+import numpy as np
+import zenoh
+
+from common.bus import BusConfig, ZenohBus, key_of
+from common.messages import Image, Topic
+from common.wire import Field, Message
+
+
+class Blob(Message):
+    data = Field("<u1", ("N",))
+
+
+class TactilePair(Message):
+    """Both hands' taxels as float32: 2 x 1062 x 4 = 8,496 bytes of payload."""
+
+    values = Field("<f4", (2, 1062))
+
+
+CASES: Final = (
+    (64, Topic("bench/htd/64", Blob), lambda: Blob(data=np.arange(64, dtype=np.uint8))),
+    (
+        8496,
+        Topic("bench/htd/8496", TactilePair),
+        lambda: TactilePair(values=np.random.default_rng(0).random((2, 1062), np.float32)),
+    ),
+    (
+        921_600,
+        Topic("bench/htd/921600", Image),
+        lambda: Image(rgb=np.random.default_rng(0).integers(0, 255, (480, 640, 3), np.uint8)),
+    ),
+)
+BLOCK = 250  # round trips per alternating block
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _spin(sub: Any) -> Any:
+    while True:
+        got = sub.try_recv()
+        if got is not None:
+            return got
+
+
+def echo(rendezvous: str) -> None:
+    """The echo process: answers raw pings with their bytes and HTD pings with the message."""
+    cfg = BusConfig(rendezvous=rendezvous)
+    with ZenohBus(cfg) as bus:
+        block = zenoh.CongestionControl.BLOCK
+        raw_pubs = {
+            n: bus.session.declare_publisher(
+                key_of(cfg.robot, f"bench/raw/{n}/pong"), congestion_control=block
+            )
+            for n, _, _ in CASES
+        }
+        raw_subs = {
+            n: bus.session.declare_subscriber(
+                key_of(cfg.robot, f"bench/raw/{n}/ping"), zenoh.handlers.RingChannel(1)
+            )
+            for n, _, _ in CASES
+        }
+        htd = [
+            (bus.subscriber(t), bus.publisher(Topic(t.suffix + "/pong", t.type)))
+            for _, t, _ in CASES
+        ]
+        bus.declare_token("bench-echo")
+        while True:
+            for n, sub in raw_subs.items():
+                s = sub.try_recv()
+                if s is not None:
+                    data = s.payload.to_bytes()
+                    np.frombuffer(data, np.uint8)
+                    raw_pubs[n].put(data)
+            for sub, pub in htd:
+                m = sub.try_recv()
+                if m is not None:
+                    pub.put(m, m.sim_ns)
+
+
+def _raw_block(pub: Any, sub: Any, payload: bytes, n: int) -> list[float]:
+    out = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        pub.put(payload)
+        s = _spin(sub)
+        np.frombuffer(s.payload.to_bytes(), np.uint8)
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def _htd_block(pub: Any, sub: Any, msg: Message, n: int) -> list[float]:
+    out = []
+    for i in range(n):
+        t0 = time.perf_counter()
+        pub.put(msg, i)
+        _spin(sub)
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def run(round_trips: int = 2000, warmup: int = 200) -> dict[str, Any]:
+    rendezvous = f"tcp/127.0.0.1:{_free_port()}"
+    child = subprocess.Popen([sys.executable, "-m", "htd.bench_bus", "--echo", rendezvous])
+    try:
+        return _ping(BusConfig(rendezvous=rendezvous), round_trips, warmup)
+    finally:
+        child.kill()
+        child.wait()
+
+
+def _ping(cfg: BusConfig, round_trips: int, warmup: int) -> dict[str, Any]:
+    results = []
+    with ZenohBus(cfg) as bus:
+        deadline = time.monotonic() + 20
+        while "bench-echo" not in bus.alive(timeout=0.2):
+            if time.monotonic() > deadline:
+                raise RuntimeError("bench echo process did not come up")
+        block = zenoh.CongestionControl.BLOCK
+        for size, topic, make in CASES:
+            raw_pub = bus.session.declare_publisher(
+                key_of(cfg.robot, f"bench/raw/{size}/ping"), congestion_control=block
+            )
+            raw_sub = bus.session.declare_subscriber(
+                key_of(cfg.robot, f"bench/raw/{size}/pong"), zenoh.handlers.RingChannel(1)
+            )
+            pub = bus.publisher(topic)
+            sub = bus.subscriber(Topic(topic.suffix + "/pong", topic.type))
+            msg = make()
+            payload = bytes(size)
+            time.sleep(0.2)
+            _raw_block(raw_pub, raw_sub, payload, warmup)
+            _htd_block(pub, sub, msg, warmup)
+            raw: list[float] = []
+            htd: list[float] = []
+            while len(raw) < round_trips:
+                k = min(BLOCK, round_trips - len(raw))
+                raw += _raw_block(raw_pub, raw_sub, payload, k)
+                htd += _htd_block(pub, sub, msg, k)
+            r, h = np.array(raw) * 1e6, np.array(htd) * 1e6
+            results.append(
+                {
+                    "payload_bytes": size,
+                    "htd_message_bytes": msg.nbytes(),
+                    "raw_p50_us": round(float(np.percentile(r, 50)), 1),
+                    "raw_p99_us": round(float(np.percentile(r, 99)), 1),
+                    "htd_p50_us": round(float(np.percentile(h, 50)), 1),
+                    "htd_p99_us": round(float(np.percentile(h, 99)), 1),
+                    "p50_ratio": round(float(np.percentile(h, 50) / np.percentile(r, 50)), 3),
+                    "shm": sub._source.shm_received > 0,
+                    "round_trips": round_trips,
+                }
+            )
+            for x in (raw_pub, raw_sub):
+                x.undeclare()
+            pub.close()
+            sub.close()
+    return {"results": results}
+
+
+def main(as_json: bool = True, round_trips: int = 2000) -> int:
+    out = run(round_trips)
+    if as_json:
+        print(json.dumps(out))
+    else:
+        for r in out["results"]:
+            print(
+                f"{r['payload_bytes']:>8d} B  raw p50 {r['raw_p50_us']:7.1f} us "
+                f"p99 {r['raw_p99_us']:7.1f}  htd p50 {r['htd_p50_us']:7.1f} us "
+                f"p99 {r['htd_p99_us']:7.1f}  ratio {r['p50_ratio']:.3f}  shm {r['shm']}"
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 3 and sys.argv[1] == "--echo":
+        echo(sys.argv[2])
+    else:
+        sys.exit(main())

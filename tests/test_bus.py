@@ -1,0 +1,104 @@
+"""The bus across real processes: delivery, shared memory, bad input, echo/hz/ps."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import zenoh
+
+from common.bus import BusConfig, ZenohBus, key_of
+from common.messages import CAMERA_HEAD_LEFT, CMD_BODY, BodyCommand, Image
+from tests.conftest import ROOT, htd_cmd, wait_for
+
+PUBLISHER = """
+import sys, time, numpy as np
+from common.bus import BusConfig, ZenohBus
+from common.messages import CAMERA_HEAD_LEFT, CMD_BODY, BodyCommand, Image
+with ZenohBus(BusConfig(rendezvous=sys.argv[1])) as bus:
+    img, cmd = bus.publisher(CAMERA_HEAD_LEFT), bus.publisher(CMD_BODY)
+    bus.declare_token("pub")
+    frame = np.arange(120 * 160 * 3, dtype=np.uint8).reshape(120, 160, 3)
+    for i in range(10_000):
+        img.put(Image(rgb=frame), sim_ns=i)
+        cmd.put(BodyCommand(height=0.5 + i * 1e-3), sim_ns=i)
+        time.sleep(0.01)
+"""
+
+
+def test_messages_cross_processes_and_images_use_shared_memory(procs, rendezvous) -> None:
+    procs.append(subprocess.Popen([sys.executable, "-c", PUBLISHER, rendezvous], cwd=ROOT))
+    with ZenohBus(BusConfig(rendezvous=rendezvous)) as bus:
+        img = bus.subscriber(CAMERA_HEAD_LEFT)
+        cmd = bus.subscriber(CMD_BODY, mode="fifo")
+        got = wait_for(lambda: img.try_recv(), timeout=20)
+        assert got is not None and got.rgb.shape == (120, 160, 3)
+        np.testing.assert_array_equal(got.rgb.reshape(-1)[:5], np.arange(5))
+        seen = []
+        wait_for(lambda: seen.extend(iter(cmd.try_recv, None)) or len(seen) >= 5, timeout=10)
+        assert len(seen) >= 5
+        assert all(b.seq == a.seq + 1 for a, b in zip(seen, seen[1:], strict=False))
+        assert cmd.counters.lost == 0
+        assert wait_for(lambda: img.try_recv() and img._source.shm_received > 0, timeout=10)
+
+
+def test_malformed_buffers_on_the_wire_are_counted(procs, rendezvous) -> None:
+    with (
+        ZenohBus(BusConfig(rendezvous=rendezvous)) as a,
+        ZenohBus(BusConfig(rendezvous=rendezvous)) as b,
+    ):
+        sub = b.subscriber(CMD_BODY, mode="fifo")
+        time.sleep(0.5)
+        raw = a.session.declare_publisher(key_of("g1", CMD_BODY))
+        for payload in (
+            b"",
+            b"x" * 10,
+            Image(rgb=np.zeros((2, 2, 3), np.uint8)).encode(),
+            BodyCommand(height=0.3).encode(),
+        ):
+            raw.put(payload)
+        good = wait_for(lambda: sub.try_recv(), timeout=5)
+        assert good is not None and float(good.height) == 0.3
+        assert sum(sub.counters.bad.values()) == 3  # empty and short (size), image (schema)
+        assert set(sub.counters.bad) == {"size", "schema"}
+
+
+def test_echo_hz_and_ps_see_a_running_service(procs, rendezvous) -> None:
+    bus = ["--bus", f"rendezvous={rendezvous}"]
+    procs.append(subprocess.Popen(htd_cmd("run", "talker", "--set", "rate_hz=100", *bus), cwd=ROOT))
+    echo = subprocess.run(
+        htd_cmd("echo", "demo/chatter", "-n", "1", "--duration", "20", *bus),
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
+    assert "demo/chatter Chatter seq=" in echo.stdout and "count" in echo.stdout
+    hz = subprocess.run(
+        htd_cmd("hz", "demo/chatter", "--duration", "3.5", *bus),
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
+    rates = [float(line.split()[1]) for line in hz.stdout.splitlines()[1:]]
+    assert rates and 60 < max(rates) < 140, hz.stdout
+    ps = subprocess.run(
+        htd_cmd("ps", "--json", *bus), capture_output=True, text=True, timeout=60, cwd=ROOT
+    )
+    rows = json.loads(ps.stdout)
+    assert rows["talker"]["alive"] is True and rows["talker"]["ticks"] > 0
+
+
+def test_zenoh_raw_put_without_buffer_protocol_is_what_we_assume() -> None:
+    """The binding takes bytes/bytearray; a received ZBytes has no buffer protocol."""
+    z = zenoh.ZBytes(b"abc")
+    try:
+        memoryview(z)  # type: ignore[arg-type]
+        has_buffer = True
+    except TypeError:
+        has_buffer = False
+    assert not has_buffer

@@ -1,0 +1,90 @@
+"""Strict config loading and the CLI's exit code 2 on config mistakes."""
+
+from __future__ import annotations
+
+import subprocess
+from dataclasses import dataclass, field
+from typing import Literal
+
+import pytest
+
+from common.bus import BusConfig
+from common.config import ConfigError, from_dict, parse_overrides
+from common.service import ServiceConfig
+from tests.conftest import htd_cmd
+
+
+@dataclass(frozen=True)
+class Inner:
+    gain: float = 1.0
+
+
+@dataclass(frozen=True)
+class Outer:
+    mode: Literal["a", "b"] = "a"
+    n: int = 1
+    names: tuple[str, ...] = ()
+    inner: Inner = field(default_factory=Inner)
+
+
+def test_valid_config_builds() -> None:
+    cfg = from_dict(Outer, {"mode": "b", "n": 3, "names": ["x"], "inner": {"gain": 2}})
+    assert cfg == Outer("b", 3, ("x",), Inner(2.0))
+
+
+@pytest.mark.parametrize(
+    ("data", "match"),
+    [
+        ({"nn": 1}, r"unknown key nn; valid keys: inner, mode, n, names"),
+        ({"inner": {"gian": 1}}, r"unknown key inner\.gian; valid keys: gain"),
+        ({"mode": "c"}, r"mode: 'c' is not valid; valid: one of 'a', 'b'"),
+        ({"n": "3"}, r"n: expected an integer"),
+        ({"n": True}, r"n: expected an integer"),
+        ({"inner": {"gain": "x"}}, r"inner\.gain: expected a number"),
+        ({"names": "x"}, r"names: expected a list"),
+    ],
+)
+def test_mistakes_name_the_key(data: dict, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        from_dict(Outer, data)
+
+
+def test_bus_endpoint_is_checked() -> None:
+    with pytest.raises(ConfigError, match=r"bus\.connect: bad endpoint 'localhost:7447'"):
+        from_dict(BusConfig, {"connect": ["localhost:7447"]})
+    with pytest.raises(ConfigError, match="has no port"):
+        BusConfig(rendezvous="tcp/127.0.0.1")
+
+
+def test_service_config_checks() -> None:
+    with pytest.raises(ConfigError, match="clock"):
+        from_dict(ServiceConfig, {"clock": "wall"})
+    with pytest.raises(ConfigError, match="rate_hz"):
+        from_dict(ServiceConfig, {"rate_hz": -1})
+
+
+def test_overrides_parse_toml_values() -> None:
+    assert parse_overrides(["a.b=3", "c=true", "d=hello", "e=[1, 2]"]) == {
+        "a": {"b": 3},
+        "c": True,
+        "d": "hello",
+        "e": [1, 2],
+    }
+    with pytest.raises(ConfigError):
+        parse_overrides(["novalue"])
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["run", "talker", "--set", "rate_hz=fast"], "rate_hz: expected a number"),
+        (["run", "talker", "--set", "colour=red"], "unknown key colour"),
+        (["run", "nosuch"], "unknown service 'nosuch'; valid:"),
+        (["echo", "x", "--bus", 'connect=["bad"]'], "bus.connect: bad endpoint"),
+        (["up", "nosuchprofile"], "no profile 'nosuchprofile'; valid: demo"),
+    ],
+)
+def test_cli_config_errors_exit_2(args: list[str], needle: str) -> None:
+    r = subprocess.run(htd_cmd(*args), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert needle in r.stderr

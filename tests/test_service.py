@@ -1,0 +1,111 @@
+"""The service base: the stale-input rule, bad input, the tick schedule."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from common.bus import BusConfig
+from common.clock import RateClock, Schedule
+from common.membus import MemBus
+from common.messages import CMD_BODY, TARGET_LOWER, BodyCommand, LowerTarget
+from common.service import Service, ServiceConfig, Tick
+
+
+class Holder(Service[ServiceConfig]):
+    """Publishes the commanded height, or holds 0.72 when the command is stale."""
+
+    name = "holder"
+
+    def setup(self) -> None:
+        self.cmd = self.input(CMD_BODY, deadline_s=0.1)
+        self.out = LowerTarget()
+        self.seen: list[tuple[bool, float]] = []
+
+    def step(self, tick: Tick) -> None:
+        got = self.latest(self.cmd)
+        self.seen.append((got.stale, got.age_s))
+        self.out.q[0] = 0.72 if got.stale or got.msg is None else float(got.msg.height)
+        self.publish(TARGET_LOWER, self.out)
+
+
+def make(clock: str = "realtime") -> tuple[Holder, MemBus]:
+    bus = MemBus()
+    svc = Holder(ServiceConfig(clock=clock, bus=BusConfig(rendezvous="")), bus)  # type: ignore[arg-type]
+    svc.setup()
+    return svc, bus
+
+
+def test_realtime_staleness_by_wall_age() -> None:
+    svc, bus = make()
+    out = bus.subscriber(TARGET_LOWER, mode="fifo")
+    pub = bus.publisher(CMD_BODY)
+    now = time.time_ns()
+    svc.run_tick(Tick(0, 0, now, -1), 0.02)  # nothing received yet
+    pub.put(BodyCommand(height=0.5), sim_ns=0, wall_ns=now - 50_000_000)  # 50 ms old
+    svc.run_tick(Tick(1, 0, now, -1), 0.02)
+    svc.run_tick(Tick(2, 0, now + 80_000_000, -1), 0.02)  # now 130 ms old
+    assert svc.seen[0] == (True, float("inf"))
+    assert svc.seen[1][0] is False and svc.seen[1][1] == pytest.approx(0.05)
+    assert svc.seen[2][0] is True
+    got = [float(out.try_recv().q[0]) for _ in range(3)]  # type: ignore[union-attr]
+    assert got == [0.72, 0.5, 0.72]
+    assert svc.stale == 2
+
+
+def test_lockstep_staleness_by_sim_age() -> None:
+    svc, bus = make("lockstep")
+    bus.publisher(CMD_BODY).put(BodyCommand(height=0.6), sim_ns=1_000_000_000, wall_ns=0)
+    svc.run_tick(Tick(0, 1_050_000_000, time.time_ns(), 210), None)
+    svc.run_tick(Tick(1, 1_200_000_000, time.time_ns(), 240), None)
+    assert svc.seen[0][0] is False and svc.seen[0][1] == pytest.approx(0.05)
+    assert svc.seen[1][0] is True
+
+
+def test_malformed_input_is_dropped_and_counted_not_raised() -> None:
+    svc, bus = make()
+    good = BodyCommand(height=0.4).encode(wall_ns=time.time_ns())
+    for bad in (b"garbage", LowerTarget().encode(), good[:-8]):  # short, other type, truncated
+        bus.inject(CMD_BODY, bad)
+        svc.run_tick(Tick(0, 0, time.time_ns(), -1), 0.02)
+    c = svc.cmd.sub.counters
+    assert dict(c.bad) == {"size": 2, "schema": 1}
+    assert c.received == 0
+    bus.inject(CMD_BODY, good)
+    svc.run_tick(Tick(1, 0, time.time_ns(), -1), 0.02)
+    assert svc.cmd.msg is not None and float(svc.cmd.msg.height) == pytest.approx(0.4)
+
+
+def test_fifo_subscriber_counts_lost_sequence_numbers() -> None:
+    bus = MemBus()
+    sub = bus.subscriber(CMD_BODY, mode="fifo")
+    msgs = [BodyCommand().encode(seq=s) for s in (0, 1, 4, 5, 2)]
+    for data in msgs:
+        bus.inject(CMD_BODY, data)
+    while sub.try_recv() is not None:
+        pass
+    assert sub.counters.lost == 2 and sub.counters.restarts == 1
+
+
+@pytest.mark.parametrize(
+    ("rate", "steps"),
+    [(50, [0, 4, 8, 12, 16, 20, 24, 28]), (30, [0, 7, 14, 20, 27]), (200, list(range(30)))],
+)
+def test_schedule_rounds_to_the_first_step_at_or_after(rate: int, steps: list[int]) -> None:
+    s = Schedule(rate, 200)
+    assert [i for i in range(30) if s.is_tick(i)] == steps
+    for i in range(30):
+        assert s.last_at_or_before(i) == max(t for t in steps if t <= i)
+
+
+def test_schedule_rejects_rates_above_physics() -> None:
+    with pytest.raises(ValueError, match="above the physics rate"):
+        Schedule(400, 200)
+
+
+def test_rate_clock_ticks_on_time() -> None:
+    clock = RateClock(200.0)
+    late = [clock.wait() for _ in range(40)]
+    assert np.median(late) < 0.002  # generous: the machine is shared

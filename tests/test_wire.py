@@ -1,0 +1,186 @@
+"""Wire format: round trips, golden bytes, fuzzing, and the documented layout."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common import messages as m
+from common.wire import (
+    ALIGN,
+    HEADER_SIZE,
+    MAGIC,
+    REGISTRY,
+    BadMagic,
+    BadSchema,
+    BadSize,
+    BadVersion,
+    Encoder,
+    Message,
+    WireError,
+    decode_any,
+    text,
+)
+
+GOLDEN = Path(__file__).parent / "golden" / "wire.json"
+TYPES = sorted({t.type for t in m.TOPICS} | {m.Ack, m.ServiceStatus}, key=lambda c: c.__name__)
+
+
+def sample(cls: type[Message], seed: int = 0) -> Message:
+    """A deterministic instance of `cls` with every field filled."""
+    rng = np.random.default_rng(seed)
+    dims = {"H": 6, "W": 8, "D": 5, "N": 7}
+    values = {}
+    for f in cls.FIELDS:
+        shape = f.concrete_shape(dims)
+        if f.dtype.kind == "S":
+            values[f.name] = np.array(f"{cls.__name__}.{f.name}".encode()[: f.dtype.itemsize])
+        elif f.dtype.kind == "f":
+            values[f.name] = rng.standard_normal(shape).astype(f.dtype)
+        else:
+            info = np.iinfo(f.dtype)
+            values[f.name] = rng.integers(0, min(info.max, 4095), shape, endpoint=True)
+    return cls(**values)
+
+
+@pytest.mark.parametrize("cls", TYPES, ids=lambda c: c.__name__)
+def test_round_trip_every_message(cls: type[Message]) -> None:
+    msg = sample(cls)
+    data = msg.encode(seq=7, sim_ns=123_456_789, wall_ns=987_654_321)
+    out = cls.decode(data)
+    assert (out.seq, out.sim_ns, out.wall_ns) == (7, 123_456_789, 987_654_321)
+    for name, arr in msg.arrays().items():
+        got = getattr(out, name)
+        assert got.dtype == arr.dtype and got.shape == arr.shape
+        np.testing.assert_array_equal(got, arr)
+        assert not got.flags.writeable, "decoded fields are read-only views"
+    assert type(decode_any(data)) is cls
+
+
+@pytest.mark.parametrize("cls", TYPES, ids=lambda c: c.__name__)
+def test_golden_bytes(cls: type[Message]) -> None:
+    """The encoding of one fixed message of each type never changes silently."""
+    golden = json.loads(GOLDEN.read_text())
+    data = sample(cls).encode(seq=1, sim_ns=2, wall_ns=3)
+    entry = golden[cls.__name__]
+    assert entry["schema"] == cls.SCHEMA
+    assert entry["size"] == len(data)
+    assert entry["sha256"] == hashlib.sha256(data).hexdigest()
+
+
+def test_layout_matches_the_documented_format_by_hand() -> None:
+    """BodyCommand built byte by byte from docs/wire-format.md decodes to the same values."""
+    vel, rpy, h = (0.1, -0.2, 0.3), (0.01, 0.02, 0.03), 0.72
+    hdr = struct.pack("<4sHHQQqqII", MAGIC, 1, 0, m.BodyCommand.SCHEMA_HASH, 5, 10, 20, 0, 0)
+    # fields at 16-byte aligned offsets after the 48-byte header: vel @48, rpy @80, height @112
+    body = bytearray(128)
+    body[:48] = hdr
+    struct.pack_into("<3d", body, 48, *vel)
+    struct.pack_into("<3d", body, 80, *rpy)
+    struct.pack_into("<d", body, 112, h)
+    struct.pack_into("<I", body, 40, 128)
+    assert bytes(body) == m.BodyCommand(vel=vel, rpy=rpy, height=h).encode(5, 10, 20)
+    out = m.BodyCommand.decode(bytes(body))
+    assert out.vel.tolist() == list(vel) and float(out.height) == h
+    import hashlib as hl
+
+    want = int.from_bytes(
+        hl.blake2b(m.BodyCommand.SCHEMA.encode(), digest_size=8).digest(), "little"
+    )
+    assert want == m.BodyCommand.SCHEMA_HASH
+    assert m.BodyCommand.SCHEMA == "BodyCommand;vel:<f8:[3];rpy:<f8:[3];height:<f8:[]"
+
+
+def test_dynamic_dims_travel_in_the_header() -> None:
+    img = m.Image(rgb=np.arange(4 * 6 * 3, dtype=np.uint8).reshape(4, 6, 3))
+    data = img.encode()
+    assert struct.unpack_from("<I2I", data, 44) == (2, 4, 6)
+    offset = (HEADER_SIZE + 8 + ALIGN - 1) // ALIGN * ALIGN
+    assert data[offset : offset + 72] == img.rgb.tobytes()
+    np.testing.assert_array_equal(m.Image.decode(data).rgb, img.rgb)
+
+
+def test_wrong_header_fields_are_named() -> None:
+    data = bytearray(m.HandForce(force=np.ones(6)).encode())
+    bad = bytearray(data)
+    bad[:4] = b"XXXX"
+    with pytest.raises(BadMagic):
+        m.HandForce.decode(bytes(bad))
+    bad = bytearray(data)
+    bad[4] = 9
+    with pytest.raises(BadVersion):
+        m.HandForce.decode(bytes(bad))
+    with pytest.raises(BadSchema):
+        m.Tactile.decode(bytes(data))
+    with pytest.raises(BadSize):
+        m.HandForce.decode(bytes(data[:-1]))
+    with pytest.raises(BadSize):
+        m.HandForce.decode(bytes(data) + b"\0")
+
+
+def test_encoder_reuses_its_buffer_and_follows_dims() -> None:
+    enc = Encoder()
+    enc.encode(m.Image(rgb=np.zeros((2, 2, 3), np.uint8)), 0, 0, 0)
+    first = enc.buf
+    enc.encode(m.Image(rgb=np.ones((2, 2, 3), np.uint8)), 1, 0, 0)
+    assert enc.buf is first
+    enc.encode(m.Image(rgb=np.ones((3, 5, 3), np.uint8)), 2, 0, 0)
+    assert m.Image.decode(bytes(enc.buf)).rgb.shape == (3, 5, 3)
+
+
+def test_wrong_shapes_and_names_are_refused() -> None:
+    with pytest.raises(TypeError, match="unknown field"):
+        m.HandForce(forces=np.ones(6))
+    with pytest.raises(ValueError, match="shape"):
+        m.HandForce(force=np.ones(5)).encode()
+
+
+def test_text_fields() -> None:
+    ev = m.EpisodeEvent(task="insert_t", seed=3, reason="done")
+    out = m.EpisodeEvent.decode(ev.encode())
+    assert text(out.task) == "insert_t" and text(out.reason) == "done"
+
+
+def test_every_schema_hash_is_registered_once() -> None:
+    for cls in TYPES:
+        assert REGISTRY[cls.SCHEMA_HASH] is cls
+
+
+VALID = [sample(c).encode(1, 2, 3) for c in TYPES]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=600))
+def test_fuzz_random_buffers_raise_only_wire_errors(data: bytes) -> None:
+    for cls in (m.BodyCommand, m.Image, m.Tactile):
+        try:
+            cls.decode(data)
+        except WireError:
+            pass
+    try:
+        decode_any(data)
+    except WireError:
+        pass
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.sampled_from(range(len(VALID))), st.data())
+def test_fuzz_truncated_and_mutated_buffers(index: int, data: st.DataObject) -> None:
+    buf = bytearray(VALID[index])
+    cut = data.draw(st.integers(0, len(buf)))
+    flips = data.draw(st.lists(st.tuples(st.integers(0, 63), st.integers(0, 255)), max_size=4))
+    for pos, val in flips:
+        if pos < len(buf):
+            buf[pos] = val
+    for b in (bytes(buf[:cut]), bytes(buf)):
+        try:
+            decode_any(b)
+        except WireError:
+            pass
