@@ -232,7 +232,7 @@ class ZenohSource:
     def __init__(self, session: zenoh.Session, key: str, mode: str, depth: int) -> None:
         if mode not in ("latest", "fifo"):
             raise ConfigError(f"subscriber mode {mode!r}; valid: 'latest', 'fifo'")
-        handler = (
+        handler: Any = (
             zenoh.handlers.RingChannel(1) if mode == "latest" else zenoh.handlers.FifoChannel(depth)
         )
         self._sub = session.declare_subscriber(key, handler)

@@ -26,7 +26,7 @@ def _describe(tp: Any) -> str:
     if origin is typing.Literal:
         return "one of " + ", ".join(repr(a) for a in get_args(tp))
     if dataclasses.is_dataclass(tp):
-        return f"a table ({tp.__name__})"
+        return f"a table ({getattr(tp, '__name__', tp)})"
     return getattr(tp, "__name__", str(tp))
 
 

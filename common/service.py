@@ -59,7 +59,7 @@ C = TypeVar("C", bound=ServiceConfig)
 
 
 class Tick(NamedTuple):
-    index: int  # this service's tick count since start
+    n: int  # this service's tick count since start
     sim_ns: int  # sim time of the tick [ns] (lockstep: exact; realtime: newest clock seen)
     wall_ns: int  # wall time at the start of the tick [ns]
     step: int  # physics step of the tick (lockstep), or -1
@@ -98,7 +98,7 @@ class Input(Generic[M]):
 class Service(Generic[C]):
     """Base class of every service. Subclasses set `name` and implement setup/step."""
 
-    name: ClassVar[str] = "service"
+    name: str = "service"
     config_type: ClassVar[type[ServiceConfig]] = ServiceConfig
 
     def __init__(self, cfg: C, bus: Any, name: str | None = None) -> None:

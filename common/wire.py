@@ -106,7 +106,7 @@ class FieldSlot(NamedTuple):
     dtype: np.dtype[Any]
     shape: tuple[int, ...]
     offset: int
-    count: int
+    n: int  # element count
 
 
 @dataclass(frozen=True)
@@ -298,7 +298,7 @@ class Encoder:
         elif len(self.buf) < lay.size:
             raise BadSize(f"{cls.__name__}: buffer of {len(self.buf)} bytes, needs {lay.size}")
         self._views = [
-            np.frombuffer(self.buf, s.dtype, s.count, s.offset).reshape(s.shape) for s in lay.slots
+            np.frombuffer(self.buf, s.dtype, s.n, s.offset).reshape(s.shape) for s in lay.slots
         ]
         self._names = [s.name for s in lay.slots]
         self._key, self._layout = (cls, dims), lay

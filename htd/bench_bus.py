@@ -88,16 +88,16 @@ def echo(rendezvous: str) -> None:
         ]
         bus.declare_token("bench-echo")
         while True:
-            for n, sub in raw_subs.items():
-                s = sub.try_recv()
+            for n, raw_sub in raw_subs.items():
+                s = raw_sub.try_recv()
                 if s is not None:
                     data = s.payload.to_bytes()
                     np.frombuffer(data, np.uint8)
                     raw_pubs[n].put(data)
-            for sub, pub in htd:
-                m = sub.try_recv()
+            for htd_sub, htd_pub in htd:
+                m = htd_sub.try_recv()
                 if m is not None:
-                    pub.put(m, m.sim_ns)
+                    htd_pub.put(m, m.sim_ns)
 
 
 def _raw_block(pub: Any, sub: Any, payload: bytes, n: int) -> list[float]:
@@ -169,7 +169,7 @@ def _ping(cfg: BusConfig, round_trips: int, warmup: int) -> dict[str, Any]:
                     "htd_p50_us": round(float(np.percentile(h, 50)), 1),
                     "htd_p99_us": round(float(np.percentile(h, 99)), 1),
                     "p50_ratio": round(float(np.percentile(h, 50) / np.percentile(r, 50)), 3),
-                    "shm": sub._source.shm_received > 0,
+                    "shm": getattr(sub._source, "shm_received", 0) > 0,
                     "round_trips": round_trips,
                 }
             )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import struct
@@ -160,14 +161,10 @@ VALID = [sample(c).encode(1, 2, 3) for c in TYPES]
 @given(st.binary(max_size=600))
 def test_fuzz_random_buffers_raise_only_wire_errors(data: bytes) -> None:
     for cls in (m.BodyCommand, m.Image, m.Tactile):
-        try:
+        with contextlib.suppress(WireError):
             cls.decode(data)
-        except WireError:
-            pass
-    try:
+    with contextlib.suppress(WireError):
         decode_any(data)
-    except WireError:
-        pass
 
 
 @settings(max_examples=400, deadline=None)
@@ -180,7 +177,5 @@ def test_fuzz_truncated_and_mutated_buffers(index: int, data: st.DataObject) -> 
         if pos < len(buf):
             buf[pos] = val
     for b in (bytes(buf[:cut]), bytes(buf)):
-        try:
+        with contextlib.suppress(WireError):
             decode_any(b)
-        except WireError:
-            pass

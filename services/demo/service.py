@@ -43,8 +43,8 @@ class Talker(Service[TalkerConfig]):
         self.msg = Chatter(count=0, data=np.zeros(self.cfg.payload_floats, np.float32))
 
     def step(self, tick: Tick) -> None:
-        self.msg.count[...] = tick.index
-        self.msg.data[:] = np.float32(tick.index)
+        self.msg.count[...] = tick.n
+        self.msg.data[:] = np.float32(tick.n)
         self.publish(CHATTER, self.msg)
 
 
