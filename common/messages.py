@@ -72,7 +72,8 @@ class Tactile(Message):
 
 
 class HandForce(Message):
-    """One hand's per-actuator force, hand order (little .. thumb rotation), [N]."""
+    """One hand's per-actuator force, hand order (little .. thumb rotation): the actuator
+    torque at each driven joint, [N m] (the sim has no per-finger lever arm model)."""
 
     force = Field("<f8", (N_HAND_ACT,))
 

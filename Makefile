@@ -1,0 +1,43 @@
+# Two entry points for a new machine: `make demo` (the main job) and `make test` (the suite).
+# Both create .venv and install the pinned project into it when missing or out of date.
+
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-stamp
+export MUJOCO_GL ?= egl
+
+.PHONY: setup test test-all lint demo bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip check
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
+
+# The suite CI runs: lint, type check, then every test not marked slow.
+test: lint
+	$(PY) -m pytest -m "not slow" -q
+
+test-all: lint
+	$(PY) -m pytest -q
+
+# The main job, for now: a talker and a listener under the supervisor, with live rates.
+demo: $(STAMP)
+	$(VENV)/bin/htd up demo --duration 14 & \
+	sleep 5; \
+	$(VENV)/bin/htd hz demo/chatter status/talker status/listener --duration 6; \
+	$(VENV)/bin/htd ps; \
+	wait
+
+bench: $(STAMP)
+	$(VENV)/bin/htd bench bus --json
+
+clean:
+	rm -rf $(VENV) *.egg-info .pytest_cache .ruff_cache .mypy_cache
