@@ -1,0 +1,100 @@
+"""`htd up`: dependency order, restart with backoff, clean stop with no orphans."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+
+from common.config import ConfigError
+from common.supervisor import load_profile
+from tests.conftest import ROOT, htd_cmd, wait_for
+
+PROFILE = """
+clock = "realtime"
+[bus]
+rendezvous = "{rdv}"
+
+[[service]]
+name = "consumer"
+kind = "tests.nodes:Consumer"
+after = ["producer"]
+[service.config]
+rate_hz = 20.0
+
+[[service]]
+name = "producer"
+kind = "tests.nodes:Producer"
+[service.config]
+rate_hz = 20.0
+"""
+
+
+def _ps(rdv: str) -> dict:
+    r = subprocess.run(
+        htd_cmd("ps", "--json", "--wait", "1.2", "--bus", f"rendezvous={rdv}"),
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
+    return json.loads(r.stdout)
+
+
+def _children(pid: int) -> list[int]:
+    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout
+    return [int(x) for x in out.split()]
+
+
+def test_order_restart_and_clean_stop(tmp_path, rendezvous, procs) -> None:
+    path = tmp_path / "two.toml"
+    path.write_text(PROFILE.format(rdv=rendezvous))
+    assert [s.name for s in load_profile(str(path)).order()] == ["producer", "consumer"]
+    sup = subprocess.Popen(htd_cmd("up", str(path)), cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    procs.append(sup)
+    rows = wait_for(
+        lambda: (
+            (r := _ps(rendezvous))
+            and {"producer", "consumer"} <= {n for n, v in r.items() if v["alive"]}
+            and r
+        ),
+        timeout=60,
+    )
+    assert rows, "both services came up"
+    first_pid = rows["producer"]["pid"]
+    os.kill(first_pid, signal.SIGKILL)
+    rows = wait_for(
+        lambda: (
+            (r := _ps(rendezvous)).get("producer", {}).get("alive")
+            and r["producer"].get("pid") not in (None, first_pid)
+            and r
+        ),
+        timeout=30,
+    )
+    assert rows, "the killed producer was restarted with a new pid"
+    children = _children(sup.pid)
+    assert len(children) == 2
+    sup.send_signal(signal.SIGINT)
+    assert sup.wait(timeout=30) == 0
+    err = sup.stderr.read() if sup.stderr else ""
+    assert err.index("started producer") < err.index("started consumer")
+    assert "restart in" in err
+    time.sleep(0.2)
+    for pid in children:
+        assert (
+            not os.path.exists(f"/proc/{pid}") or open(f"/proc/{pid}/stat").read().split()[2] == "Z"
+        )
+
+
+def test_profile_mistakes_are_config_errors(tmp_path) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text('[[service]]\nname = "a"\nkind = "talker"\nafter = ["b"]\n')
+    with pytest.raises(ConfigError, match="after: 'b' is not a service"):
+        load_profile(str(path))
+    path.write_text('[[service]]\nname = "a"\nkind = "talker"\n[service.config]\nratehz = 1\n')
+    with pytest.raises(ConfigError, match=r"unknown key service\.a\.config\.ratehz"):
+        load_profile(str(path))
