@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 
@@ -85,9 +86,8 @@ def test_order_restart_and_clean_stop(tmp_path, rendezvous, procs) -> None:
     assert "restart in" in err
     time.sleep(0.2)
     for pid in children:
-        assert (
-            not os.path.exists(f"/proc/{pid}") or open(f"/proc/{pid}/stat").read().split()[2] == "Z"
-        )
+        stat = Path(f"/proc/{pid}/stat")
+        assert not stat.exists() or stat.read_text().split()[2] == "Z", f"orphan {pid}"
 
 
 def test_profile_mistakes_are_config_errors(tmp_path) -> None:
