@@ -1,0 +1,81 @@
+"""Inference latency of `model.act` at batch 1 (for the team's benchmark command)."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import torch
+
+from .config import CAMERAS, FUTURE_FORCE, FUTURE_TACTILE, N_HANDS, PAD_MASK, TAXELS, preset
+from .htd import HTD
+
+
+def example_obs(model: HTD, batch: int = 1) -> dict[str, torch.Tensor]:
+    """Random observations with the shapes `model` expects."""
+    cfg = model.config
+    dims = {"proprio_body": cfg.dim_body, "proprio_hand": cfg.dim_hand, "hand_force": cfg.dim_force}
+    obs: dict[str, torch.Tensor] = {}
+    for k in model.input_keys:
+        if k in CAMERAS:
+            obs[k] = torch.rand(batch, 3, *cfg.image_hw)
+        elif k == "tactile":
+            obs[k] = torch.rand(batch, N_HANDS, TAXELS)
+        else:
+            obs[k] = torch.randn(batch, dims[k])
+    return obs
+
+
+def example_batch(model: HTD, batch: int = 2, pad_last: int = 0) -> dict[str, torch.Tensor]:
+    """Random observations and targets for every head of `model`; the last `pad_last`
+    chunk steps of each sample are marked as padding."""
+    cfg, H = model.config, model.config.horizon
+    out = example_obs(model, batch)
+    for k, n in cfg.action_dims.items():
+        out[k] = torch.randn(batch, H, n)
+    out[FUTURE_FORCE] = torch.randn(batch, H, cfg.dim_force)
+    out[FUTURE_TACTILE] = torch.rand(batch, H, N_HANDS, TAXELS)
+    mask = torch.zeros(batch, H, dtype=torch.bool)
+    mask[:, H - pad_last :] = pad_last > 0
+    out[PAD_MASK] = mask
+    return out
+
+
+def bench_inference(
+    preset_name: str,
+    image_hw: tuple[int, int] = (64, 80),
+    iters: int = 100,
+    *,
+    threads: int = 2,
+    warmup: int = 10,
+    compile: bool = False,
+    **overrides: Any,
+) -> dict[str, float]:
+    """p50/p99 of model.act (ms) at batch 1 on CPU, and the parameter count (millions).
+
+    compile=True times torch.compile(model.action_chunks) instead (its first call compiles,
+    ~80 s on 2 cores, and needs a C++ compiler).
+    """
+    cfg = preset(preset_name, image_hw=tuple(image_hw), **overrides)
+    prev = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        torch.manual_seed(0)
+        model = HTD(cfg).eval()
+        obs = example_obs(model)
+        step = torch.compile(model.action_chunks) if compile else model.act
+        times = []
+        with torch.inference_mode():
+            for i in range(warmup + iters):
+                t0 = time.perf_counter()
+                step(obs)
+                if i >= warmup:
+                    times.append((time.perf_counter() - t0) * 1e3)
+    finally:
+        torch.set_num_threads(prev)
+    times.sort()
+    return {
+        "infer_ms_p50": times[len(times) // 2],
+        "infer_ms_p99": times[min(len(times) - 1, round(0.99 * (len(times) - 1)))],
+        "params_m": model.num_params() / 1e6,
+    }
