@@ -179,14 +179,19 @@ class Service(Generic[C]):
         self.bus.declare_token(self.name)
         log.info("%s up (%s, %.1f Hz)", self.name, self.cfg.clock, self.cfg.rate_hz)
         try:
-            if self.cfg.clock == "lockstep":
-                self._run_lockstep(max_ticks)
-            else:
-                self._run_realtime(max_ticks)
+            self.loop(max_ticks)
         finally:
             self.teardown()
             log.info("%s down after %d ticks", self.name, self.ticks)
         return 0
+
+    def loop(self, max_ticks: int | None) -> None:
+        """The tick loop: on the realtime clock, or on the sim's lockstep clock. The sim
+        itself overrides this, since it is the one that owns time."""
+        if self.cfg.clock == "lockstep":
+            self._run_lockstep(max_ticks)
+        else:
+            self._run_realtime(max_ticks)
 
     def _run_realtime(self, max_ticks: int | None) -> None:
         clock = RateClock(self.cfg.rate_hz)
@@ -208,7 +213,7 @@ class Service(Generic[C]):
         while not self._stop.is_set() and (max_ticks is None or self.ticks < max_ticks):
             c = clock_in.recv(timeout=0.05)
             if c is None:
-                self._maybe_status()
+                self.maybe_publish_status()
                 continue
             step = int(c.step)
             if not sched.is_tick(step):
@@ -251,9 +256,10 @@ class Service(Generic[C]):
         if period is not None and time.perf_counter() - t0 > period:
             self.overruns += 1
         self.ticks += 1
-        self._maybe_status()
+        self.maybe_publish_status()
 
-    def _maybe_status(self) -> None:
+    def maybe_publish_status(self) -> None:
+        """Publish `status/<name>` if it is due (about `status_hz`)."""
         if not hasattr(self, "_status"):
             return
         now = time.perf_counter()

@@ -1,0 +1,255 @@
+"""The sim service: the robot for everyone else (DESIGN §4, §4b), over the bus.
+
+It owns time. Each physics step s (sim time s * 5 ms, monotonic over the service's life):
+publish state and senses at `state_hz` ticks and camera frames at `camera_hz` ticks, then
+the clock (lockstep: wait until every required controller answered that step), apply the
+newest valid joint targets, step the physics, and handle the episode (success, timeout,
+fall, NaN state, reset requests). A controller that misses its lockstep deadline or goes
+stale in realtime leaves the last valid targets in place (the stale-command rule), and is
+named in `htd ps`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from common import messages as m
+from common.clock import LockstepDriver, RateClock, Schedule
+from common.config import ConfigError
+from common.service import Input, Service, ServiceConfig
+from common.wire import text
+
+from .model import CAMERAS, ModelConfig
+from .physics import Physics, PhysicsConfig
+from .render import RenderConfig
+from .state import SimState
+from .tasks import TASKS
+
+log = logging.getLogger("htd.sim")
+
+CAMERA_TOPICS = {t.suffix.split("/")[1]: t for t in m.CAMERAS}
+TARGETS = (("lower", m.TARGET_LOWER), ("upper", m.TARGET_UPPER), ("hand", m.TARGET_HAND))
+
+
+@dataclass(frozen=True)
+class SimConfig(ServiceConfig):
+    """rate_hz is the state publishing rate; the physics runs at physics_hz."""
+
+    rate_hz: float = 50.0
+    task: str = "insert_t"
+    seed: int = 0
+    fixed_base: bool = False  # component tests of arms and hands only
+    camera_hz: float = 30.0
+    cameras: tuple[str, ...] = CAMERAS
+    width: int = 160
+    height: int = 120
+    required: dict[str, float] = field(default_factory=dict)  # lockstep: name -> rate [Hz]
+    start_timeout_s: float = 30.0  # lockstep: wait this long for the required services
+    target_deadline_s: float = 0.1  # older targets count as stale (held, not extrapolated)
+    episode_s: float = 60.0
+    end_on: tuple[Literal["success", "fall"], ...] = ("success", "fall")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.task not in TASKS:
+            raise ConfigError(f"task: {self.task!r}; valid: {', '.join(sorted(TASKS))}")
+        bad = [c for c in self.cameras if c not in CAMERAS]
+        if bad:
+            raise ConfigError(f"cameras: {bad} unknown; valid: {', '.join(CAMERAS)}")
+        if self.physics_hz != 200:
+            raise ConfigError("physics_hz: the sim's physics runs at 200 Hz; valid: 200")
+        if self.camera_hz <= 0 or self.camera_hz > self.physics_hz:
+            raise ConfigError(f"camera_hz: {self.camera_hz} must be in (0, {self.physics_hz}]")
+
+
+class SimService(Service[SimConfig]):
+    name = "sim"
+    config_type = SimConfig
+
+    def setup(self) -> None:
+        cfg = self.cfg
+        self.physics = Physics(PhysicsConfig(
+            model=ModelConfig(fixed_base=cfg.fixed_base),
+            render=RenderConfig(width=cfg.width, height=cfg.height), task=cfg.task))
+        self.state_sched = Schedule(cfg.rate_hz, cfg.physics_hz)
+        self.camera_sched = Schedule(cfg.camera_hz, cfg.physics_hz)
+        self.targets: dict[str, Input[Any]] = {
+            k: self.input(t, deadline_s=cfg.target_deadline_s) for k, t in TARGETS}
+        self._applied: dict[str, int] = {k: -1 for k, _ in TARGETS}  # wall_ns of last applied
+        self.reset_in = self.bus.subscriber(m.SIM_RESET, mode="fifo")
+        self.driver = (LockstepDriver(self.bus, cfg.physics_hz, dict(cfg.required),
+                                      timeout_s=cfg.lockstep_timeout_s)
+                       if cfg.clock == "lockstep" else None)
+        self._msgs = _Messages()
+        self.step_index = 0
+        self.episode = -1
+        self.seed = cfg.seed
+        self.missing: dict[str, int] = {}
+        self.rtf = 0.0
+
+    def teardown(self) -> None:
+        if self.episode >= 0:
+            self._end_episode("shutdown")
+        self.physics.close()
+
+    def detail(self) -> str:
+        miss = ",".join(f"{k}({v})" for k, v in sorted(self.missing.items()))
+        stats = self.physics.stats
+        rej = sum(stats.rejected.values())
+        clamp = sum(stats.clamped.values())
+        return (f"ep={self.episode} seed={self.seed} t={self.physics.time:.2f}s "
+                f"rtf={self.rtf:.2f} rejected={rej} clamped={clamp}"
+                + (f" missing={miss}" if miss else "") + (" " + super().detail()).rstrip())
+
+    # -- the loop ---------------------------------------------------------------------------
+
+    def loop(self, max_ticks: int | None) -> None:
+        if self.driver is not None and self.cfg.required:
+            missing = self.driver.wait_for_services(self.cfg.start_timeout_s)
+            if missing:
+                log.warning("required services not up after %.0f s: %s",
+                            self.cfg.start_timeout_s, sorted(missing))
+        self._start_episode(self.cfg.seed)
+        clock = RateClock(self.cfg.physics_hz) if self.driver is None else None
+        t_wall, s_wall = time.perf_counter(), 0
+        while not self.stopping and (max_ticks is None or self.ticks < max_ticks):
+            if clock is not None:
+                clock.wait()
+            self.sim_step()
+            if self.step_index - s_wall >= self.cfg.physics_hz:  # about once a sim second
+                now = time.perf_counter()
+                self.rtf = (self.step_index - s_wall) / self.cfg.physics_hz / (now - t_wall)
+                t_wall, s_wall = now, self.step_index
+            self.maybe_publish_status()
+        if clock is not None:
+            self.overruns += clock.overruns
+
+    def sim_step(self) -> None:
+        """One physics step with everything around it (public for tests)."""
+        s = self.step_index
+        sim_ns = s * 5_000_000
+        self._tick = self._tick._replace(sim_ns=sim_ns, wall_ns=time.time_ns(), step=s)
+        if self.state_sched.is_tick(s):
+            self.ticks += 1
+            self._publish_state(self.physics.state(), sim_ns)
+        if self.cfg.cameras and self.camera_sched.is_tick(s):
+            self._publish_cameras(sim_ns)
+        if self.driver is not None:
+            for name in self.driver.tick(s).missing:
+                self.missing[name] = self.missing.get(name, 0) + 1
+        else:
+            self._msgs.clock.step[...] = s
+            self._msgs.clock.dt_ns[...] = 5_000_000
+            self.publish(m.CLOCK, self._msgs.clock)
+        self._apply_targets()
+        healthy = self.physics.step()
+        self.step_index += 1
+        self._episode_rules(healthy)
+
+    def _apply_targets(self) -> None:
+        self._stale_now = []
+        got: dict[str, np.ndarray] = {}
+        for key, inp in self.targets.items():
+            inp.poll()
+            latest = self.latest(inp)
+            if latest.stale:
+                self._stale_now.append(inp.sub.topic.suffix)
+            msg = latest.msg
+            if msg is None or latest.stale or msg.wall_ns == self._applied[key]:
+                continue  # stale or nothing new: the last valid targets stay in place
+            self._applied[key] = msg.wall_ns
+            got[key] = np.asarray(msg.q)
+        if got:
+            hand = got.get("hand")
+            self.physics.set_targets(
+                lower=got.get("lower"), upper=got.get("upper"),
+                hand_left=None if hand is None else hand[0],
+                hand_right=None if hand is None else hand[1])
+
+    # -- episodes ---------------------------------------------------------------------------
+
+    def _episode_rules(self, healthy: bool) -> None:
+        while (req := self.reset_in.try_recv()) is not None:
+            task = text(req.task)
+            self._end_episode("request")
+            self._start_episode(int(req.seed), task or None)
+            return
+        if not healthy:
+            log.error("episode %d: physics state went unstable (NaN/runaway); resetting",
+                      self.episode)
+            self._end_episode("nan")
+        elif "success" in self.cfg.end_on and self.physics.success():
+            self._end_episode("done")
+        elif "fall" in self.cfg.end_on and not self.cfg.fixed_base and self._fallen():
+            self._end_episode("fallen")
+        elif self.physics.time >= self.cfg.episode_s:
+            self._end_episode("timeout")
+        else:
+            return
+        self._start_episode(self.seed + 1)
+
+    def _fallen(self) -> bool:
+        return bool(self.physics.state().fallen)
+
+    def _start_episode(self, seed: int, task: str | None = None) -> None:
+        self.seed = seed
+        self.episode += 1
+        if task and task not in TASKS:
+            log.warning("reset request for unknown task %r ignored; valid: %s", task,
+                        ", ".join(sorted(TASKS)))
+            task = None
+        self.physics.reset(seed, task)
+        self._publish_event(0, "")
+
+    def _end_episode(self, reason: str) -> None:
+        self._publish_event(1, reason)
+        log.info("episode %d (seed %d) ended: %s, success=%s score=%.2f", self.episode,
+                 self.seed, reason, self.physics.success(), self.physics.score())
+
+    def _publish_event(self, event: int, reason: str) -> None:
+        ev = m.EpisodeEvent(event=event, task=(self.physics.task_name or "").encode(),
+                            seed=self.seed, episode=self.episode,
+                            success=int(event == 1 and self.physics.success()),
+                            score=self.physics.score() if event == 1 else 0.0,
+                            reason=reason.encode())
+        self.publish(m.EPISODE, ev, self.step_index * 5_000_000)
+
+    # -- publishing -------------------------------------------------------------------------
+
+    def _publish_state(self, st: SimState, sim_ns: int) -> None:
+        msgs = self._msgs
+        j = msgs.joints
+        j.q[:], j.dq[:], j.tau[:] = st.q, st.dq, st.tau
+        b = msgs.base
+        b.pos[:], b.quat[:], b.lin_vel[:] = st.base_pos, st.base_quat, st.base_lin_vel
+        b.ang_vel[:], b.gravity[:], b.torso_quat[:] = (st.base_ang_vel, st.projected_gravity,
+                                                       st.torso_quat)
+        msgs.tactile[0].counts[:], msgs.tactile[1].counts[:] = st.tactile_left, st.tactile_right
+        msgs.force[0].force[:], msgs.force[1].force[:] = st.hand_force_left, st.hand_force_right
+        self.publish(m.JOINTS, j, sim_ns)
+        self.publish(m.BASE, b, sim_ns)
+        self.publish(m.TACTILE_LEFT, msgs.tactile[0], sim_ns)
+        self.publish(m.TACTILE_RIGHT, msgs.tactile[1], sim_ns)
+        self.publish(m.HAND_FORCE_LEFT, msgs.force[0], sim_ns)
+        self.publish(m.HAND_FORCE_RIGHT, msgs.force[1], sim_ns)
+
+    def _publish_cameras(self, sim_ns: int) -> None:
+        frames = self.physics.renderer.render_all(self.physics.data, self.cfg.cameras)
+        for cam, rgb in frames.items():
+            self.publish(CAMERA_TOPICS[cam], m.Image(rgb=rgb), sim_ns)
+
+
+class _Messages:
+    """Message objects reused every tick (their arrays are filled in place)."""
+
+    def __init__(self) -> None:
+        self.joints = m.JointState()
+        self.base = m.BaseState()
+        self.tactile = (m.Tactile(), m.Tactile())
+        self.force = (m.HandForce(), m.HandForce())
+        self.clock = m.Clock()
