@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -39,10 +40,24 @@ def cmd_run(args: argparse.Namespace) -> int:
     from common.config import from_dict, load_toml, merge, parse_overrides
     from htd.registry import service_class
 
-    cls = service_class(args.kind)
     data: dict[str, Any] = {}
+    kind = args.kind
+    if args.profile:
+        from common.supervisor import load_profile
+
+        profile = load_profile(args.profile)
+        name = args.name or args.kind
+        specs = {s.name: s for s in profile.service}
+        if name not in specs:
+            raise ConfigError(
+                f"profile {profile.name} has no service {name!r}; valid: {', '.join(specs)}"
+            )
+        kind = specs[name].kind
+        data = profile.resolved(specs[name])
+        args.name = name
+    cls = service_class(kind)
     if args.config:
-        data = load_toml(args.config)
+        data = merge(data, load_toml(args.config))
     if args.config_json:
         data = merge(data, json.loads(args.config_json))
     data = merge(data, parse_overrides(args.set or []))
@@ -90,7 +105,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from htd.bench_bus import main as bench_bus
 
         return bench_bus(args.json, args.round_trips)
-    raise ConfigError(f"bench: unknown benchmark {args.what!r}; valid: bus")
+    if args.what == "sim":
+        from services.sim.bench import run_bench
+
+        print(json.dumps(run_bench()))
+        return 0
+    raise ConfigError(f"bench: unknown benchmark {args.what!r}; valid: bus, sim")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -99,8 +119,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("run", help="run one service in this process")
-    p.add_argument("kind", help="service kind (see `htd list`)")
+    p.add_argument("kind", help="service kind (see `htd list`), or with --profile its name")
     p.add_argument("--name", default=None, help="instance name (default: the kind)")
+    p.add_argument(
+        "--profile", default=None, help="take the config of this service from a launch profile"
+    )
     p.add_argument("--config", default=None, help="TOML file with the service's config")
     p.add_argument("--config-json", default=None, help=argparse.SUPPRESS)
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override")
@@ -141,7 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_ps)
 
     p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", help="bus")
+    p.add_argument("what", help="bus, sim")
     p.add_argument("--json", action="store_true")
     p.add_argument("--round-trips", type=int, default=2000)
     p.set_defaults(func=cmd_bench)
@@ -150,6 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    # headless rendering by default (before anything imports mujoco); a user's setting wins
+    os.environ.setdefault("MUJOCO_GL", "egl")
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",

@@ -11,6 +11,8 @@ from common.config import ConfigError
 SERVICES: dict[str, str] = {
     "talker": "services.demo.service:Talker",
     "listener": "services.demo.service:Listener",
+    "sim": "services.sim.service:SimService",
+    "hold": "services.sim.hold:HoldService",
 }
 
 

@@ -73,18 +73,27 @@ class SimService(Service[SimConfig]):
 
     def setup(self) -> None:
         cfg = self.cfg
-        self.physics = Physics(PhysicsConfig(
-            model=ModelConfig(fixed_base=cfg.fixed_base),
-            render=RenderConfig(width=cfg.width, height=cfg.height), task=cfg.task))
+        self.physics = Physics(
+            PhysicsConfig(
+                model=ModelConfig(fixed_base=cfg.fixed_base),
+                render=RenderConfig(width=cfg.width, height=cfg.height),
+                task=cfg.task,
+            )
+        )
         self.state_sched = Schedule(cfg.rate_hz, cfg.physics_hz)
         self.camera_sched = Schedule(cfg.camera_hz, cfg.physics_hz)
         self.targets: dict[str, Input[Any]] = {
-            k: self.input(t, deadline_s=cfg.target_deadline_s) for k, t in TARGETS}
+            k: self.input(t, deadline_s=cfg.target_deadline_s) for k, t in TARGETS
+        }
         self._applied: dict[str, int] = {k: -1 for k, _ in TARGETS}  # wall_ns of last applied
         self.reset_in = self.bus.subscriber(m.SIM_RESET, mode="fifo")
-        self.driver = (LockstepDriver(self.bus, cfg.physics_hz, dict(cfg.required),
-                                      timeout_s=cfg.lockstep_timeout_s)
-                       if cfg.clock == "lockstep" else None)
+        self.driver = (
+            LockstepDriver(
+                self.bus, cfg.physics_hz, dict(cfg.required), timeout_s=cfg.lockstep_timeout_s
+            )
+            if cfg.clock == "lockstep"
+            else None
+        )
         self._msgs = _Messages()
         self.step_index = 0
         self.episode = -1
@@ -102,9 +111,12 @@ class SimService(Service[SimConfig]):
         stats = self.physics.stats
         rej = sum(stats.rejected.values())
         clamp = sum(stats.clamped.values())
-        return (f"ep={self.episode} seed={self.seed} t={self.physics.time:.2f}s "
-                f"rtf={self.rtf:.2f} rejected={rej} clamped={clamp}"
-                + (f" missing={miss}" if miss else "") + (" " + super().detail()).rstrip())
+        return (
+            f"ep={self.episode} seed={self.seed} t={self.physics.time:.2f}s "
+            f"rtf={self.rtf:.2f} rejected={rej} clamped={clamp}"
+            + (f" missing={miss}" if miss else "")
+            + (" " + super().detail()).rstrip()
+        )
 
     # -- the loop ---------------------------------------------------------------------------
 
@@ -112,8 +124,11 @@ class SimService(Service[SimConfig]):
         if self.driver is not None and self.cfg.required:
             missing = self.driver.wait_for_services(self.cfg.start_timeout_s)
             if missing:
-                log.warning("required services not up after %.0f s: %s",
-                            self.cfg.start_timeout_s, sorted(missing))
+                log.warning(
+                    "required services not up after %.0f s: %s",
+                    self.cfg.start_timeout_s,
+                    sorted(missing),
+                )
         self._start_episode(self.cfg.seed)
         clock = RateClock(self.cfg.physics_hz) if self.driver is None else None
         t_wall, s_wall = time.perf_counter(), 0
@@ -167,9 +182,11 @@ class SimService(Service[SimConfig]):
         if got:
             hand = got.get("hand")
             self.physics.set_targets(
-                lower=got.get("lower"), upper=got.get("upper"),
+                lower=got.get("lower"),
+                upper=got.get("upper"),
                 hand_left=None if hand is None else hand[0],
-                hand_right=None if hand is None else hand[1])
+                hand_right=None if hand is None else hand[1],
+            )
 
     # -- episodes ---------------------------------------------------------------------------
 
@@ -180,8 +197,9 @@ class SimService(Service[SimConfig]):
             self._start_episode(int(req.seed), task or None)
             return
         if not healthy:
-            log.error("episode %d: physics state went unstable (NaN/runaway); resetting",
-                      self.episode)
+            log.error(
+                "episode %d: physics state went unstable (NaN/runaway); resetting", self.episode
+            )
             self._end_episode("nan")
         elif "success" in self.cfg.end_on and self.physics.success():
             self._end_episode("done")
@@ -200,23 +218,36 @@ class SimService(Service[SimConfig]):
         self.seed = seed
         self.episode += 1
         if task and task not in TASKS:
-            log.warning("reset request for unknown task %r ignored; valid: %s", task,
-                        ", ".join(sorted(TASKS)))
+            log.warning(
+                "reset request for unknown task %r ignored; valid: %s",
+                task,
+                ", ".join(sorted(TASKS)),
+            )
             task = None
         self.physics.reset(seed, task)
         self._publish_event(0, "")
 
     def _end_episode(self, reason: str) -> None:
         self._publish_event(1, reason)
-        log.info("episode %d (seed %d) ended: %s, success=%s score=%.2f", self.episode,
-                 self.seed, reason, self.physics.success(), self.physics.score())
+        log.info(
+            "episode %d (seed %d) ended: %s, success=%s score=%.2f",
+            self.episode,
+            self.seed,
+            reason,
+            self.physics.success(),
+            self.physics.score(),
+        )
 
     def _publish_event(self, event: int, reason: str) -> None:
-        ev = m.EpisodeEvent(event=event, task=(self.physics.task_name or "").encode(),
-                            seed=self.seed, episode=self.episode,
-                            success=int(event == 1 and self.physics.success()),
-                            score=self.physics.score() if event == 1 else 0.0,
-                            reason=reason.encode())
+        ev = m.EpisodeEvent(
+            event=event,
+            task=(self.physics.task_name or "").encode(),
+            seed=self.seed,
+            episode=self.episode,
+            success=int(event == 1 and self.physics.success()),
+            score=self.physics.score() if event == 1 else 0.0,
+            reason=reason.encode(),
+        )
         self.publish(m.EPISODE, ev, self.step_index * 5_000_000)
 
     # -- publishing -------------------------------------------------------------------------
@@ -227,8 +258,11 @@ class SimService(Service[SimConfig]):
         j.q[:], j.dq[:], j.tau[:] = st.q, st.dq, st.tau
         b = msgs.base
         b.pos[:], b.quat[:], b.lin_vel[:] = st.base_pos, st.base_quat, st.base_lin_vel
-        b.ang_vel[:], b.gravity[:], b.torso_quat[:] = (st.base_ang_vel, st.projected_gravity,
-                                                       st.torso_quat)
+        b.ang_vel[:], b.gravity[:], b.torso_quat[:] = (
+            st.base_ang_vel,
+            st.projected_gravity,
+            st.torso_quat,
+        )
         msgs.tactile[0].counts[:], msgs.tactile[1].counts[:] = st.tactile_left, st.tactile_right
         msgs.force[0].force[:], msgs.force[1].force[:] = st.hand_force_left, st.hand_force_right
         self.publish(m.JOINTS, j, sim_ns)

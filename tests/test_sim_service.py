@@ -1,0 +1,113 @@
+"""The sim service on the bus: lockstep repeatability, bad targets, episodes, processes."""
+
+from __future__ import annotations
+
+import subprocess
+import time
+
+import numpy as np
+
+from common import messages as m
+from common import robot
+from common.bus import BusConfig, ZenohBus
+from common.membus import MemBus
+from common.wire import text
+from services.sim.service import SimConfig, SimService
+from tests.conftest import ROOT, htd_cmd, wait_for
+
+
+def make_sim(**over: object) -> tuple[SimService, MemBus]:
+    bus = MemBus()
+    cfg = SimConfig(
+        clock="lockstep",
+        cameras=("head_left",),
+        width=32,
+        height=24,
+        bus=BusConfig(rendezvous=""),
+        **over,
+    )  # type: ignore[arg-type]
+    sim = SimService(cfg, bus)
+    sim.setup()
+    sim._start_episode(cfg.seed)
+    return sim, bus
+
+
+def run(seed: int, steps: int = 60) -> list[bytes]:
+    sim, bus = make_sim(seed=seed)
+    joints = bus.subscriber(m.JOINTS, mode="fifo", depth=1000)
+    lower = bus.publisher(m.TARGET_LOWER)
+    pose = np.asarray(robot.DEFAULT_POSE)[robot.LOWER]
+    out = []
+    for s in range(steps):
+        if s % 4 == 0:  # a controller at 50 Hz, deterministic in the step
+            lower.put(m.LowerTarget(q=pose + 0.05 * np.sin(s / 10)), sim_ns=s * 5_000_000)
+        sim.sim_step()
+        while (j := joints.try_recv()) is not None:
+            full = sim.physics.data.qpos.tobytes()  # includes the task's objects
+            out.append(j.q.tobytes() + j.dq.tobytes() + j.sim_ns.to_bytes(8, "little") + full)
+    sim.teardown()
+    return out
+
+
+def test_lockstep_is_bit_for_bit_repeatable_for_a_seed() -> None:
+    a, b, c = run(3), run(3), run(4)
+    assert len(a) == 15  # 60 physics steps, state at 50 Hz
+    assert a == b
+    assert a != c
+
+
+def test_bad_targets_are_counted_and_never_integrated() -> None:
+    sim, bus = make_sim()
+    pub = bus.publisher(m.TARGET_LOWER)
+    ctrl_before = sim.physics.data.ctrl.copy()
+    bad = np.full(robot.N_LOWER, np.nan)
+    pub.put(m.LowerTarget(q=bad), sim_ns=0)
+    sim.sim_step()
+    assert sim.physics.stats.rejected["lower"] == 1
+    np.testing.assert_array_equal(sim.physics.data.ctrl, ctrl_before)
+    pub.put(m.LowerTarget(q=np.full(robot.N_LOWER, 50.0)), sim_ns=5_000_000)  # beyond limits
+    sim.sim_step()
+    assert sim.physics.stats.clamped["lower"] == 1
+    assert np.all(np.isfinite(sim.physics.data.ctrl))
+    bus.inject(m.TARGET_LOWER, b"\x00" * 20)  # malformed: dropped and counted
+    sim.sim_step()
+    assert sum(sim.targets["lower"].sub.counters.bad.values()) == 1
+    assert "rejected=1 clamped=1" in sim.detail()
+
+
+def test_reset_request_and_nan_state_end_the_episode() -> None:
+    sim, bus = make_sim()
+    events = bus.subscriber(m.EPISODE, mode="fifo")
+    bus.publisher(m.SIM_RESET).put(m.ResetRequest(task="insert_t", seed=42), sim_ns=0)
+    sim.sim_step()
+    sim.physics.data.qvel[:] = np.nan  # the physics blows up
+    sim.sim_step()
+    got = [(int(e.event), int(e.seed), text(e.reason)) for e in iter(events.try_recv, None)]
+    assert got == [(1, 0, "request"), (0, 42, ""), (1, 42, "nan"), (0, 43, "")]
+    assert sim.physics.healthy
+
+
+def test_sim_and_a_controller_in_lockstep_as_processes(procs, rendezvous) -> None:
+    """`htd up sim-lockstep`: the floating-base robot steps in lockstep with `hold`."""
+    sup = subprocess.Popen(
+        htd_cmd("up", "sim-lockstep", "--set", f"bus.rendezvous={rendezvous}"), cwd=ROOT
+    )
+    procs.append(sup)
+    with ZenohBus(BusConfig(rendezvous=rendezvous)) as bus:
+        joints = bus.subscriber(m.JOINTS, mode="fifo", depth=4096)
+        lower = bus.subscriber(m.TARGET_LOWER, mode="fifo", depth=4096)
+        first = wait_for(lambda: joints.try_recv(), timeout=90)
+        assert first is not None
+        t_end = time.monotonic() + 4
+        seen = [first]
+        while time.monotonic() < t_end:
+            seen += list(iter(joints.try_recv, None))
+            time.sleep(0.01)
+        stamps = np.array([j.sim_ns for j in seen])
+        assert len(stamps) > 20
+        assert np.all(np.diff(stamps) == 20_000_000), "state every 20 ms of sim time, no gaps"
+        targets = list(iter(lower.try_recv, None))
+        assert targets and all(t.sim_ns % 20_000_000 == 0 for t in targets)
+        assert not np.array_equal(seen[0].q, seen[-1].q), "the physics is stepping"
+    sup.terminate()
+    assert sup.wait(timeout=30) == 0
