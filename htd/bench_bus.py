@@ -26,8 +26,10 @@ from common.messages import Image, Topic
 from common.wire import Field, Message
 
 
-class Blob(Message):
-    data = Field("<u1", ("N",))
+class Blob64(Message):
+    """64 bytes of payload (the size of a body command plus change)."""
+
+    data = Field("<u1", (64,))
 
 
 class TactilePair(Message):
@@ -37,7 +39,7 @@ class TactilePair(Message):
 
 
 CASES: Final = (
-    (64, Topic("bench/htd/64", Blob), lambda: Blob(data=np.arange(64, dtype=np.uint8))),
+    (64, Topic("bench/htd/64", Blob64), lambda: Blob64(data=np.arange(64, dtype=np.uint8))),
     (
         8496,
         Topic("bench/htd/8496", TactilePair),

@@ -173,6 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)
     # headless rendering by default (before anything imports mujoco); a user's setting wins
     os.environ.setdefault("MUJOCO_GL", "egl")
     logging.basicConfig(

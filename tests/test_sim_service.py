@@ -111,3 +111,12 @@ def test_sim_and_a_controller_in_lockstep_as_processes(procs, rendezvous) -> Non
         assert not np.array_equal(seen[0].q, seen[-1].q), "the physics is stepping"
     sup.terminate()
     assert sup.wait(timeout=30) == 0
+
+
+def test_a_missing_controller_is_reported_and_targets_hold() -> None:
+    sim, bus = make_sim(required={"ghost": 50.0}, lockstep_timeout_s=0.01)
+    ctrl = sim.physics.data.ctrl.copy()
+    for _ in range(5):
+        sim.sim_step()
+    assert "missing=ghost(2)" in sim.detail()  # due at steps 0 and 4
+    np.testing.assert_array_equal(sim.physics.data.ctrl, ctrl)
