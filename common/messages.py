@@ -40,6 +40,15 @@ class EpisodeEvent(Message):
     reason = Field("S64", (), "why it stopped: done, timeout, fallen, nan, request")
 
 
+class TaskState(Message):
+    """Privileged object poses of the running task, world frame (for scripted operators
+    and evaluation only; a policy never sees it). `names` lists the N objects, comma-
+    separated, in row order; each pose row is x y z qw qx qy qz."""
+
+    names = Field("S128")
+    poses = Field("<f8", ("N", 7))
+
+
 class ResetRequest(Message):
     task = Field("S32")
     seed = Field("<i8")
@@ -171,6 +180,7 @@ class Topic(NamedTuple):
 CLOCK: Final = Topic("clock", Clock)
 EPISODE: Final = Topic("episode", EpisodeEvent)
 SIM_RESET: Final = Topic("sim/reset", ResetRequest)
+SIM_TASK: Final = Topic("sim/task", TaskState)
 JOINTS: Final = Topic("state/joints", JointState)
 BASE: Final = Topic("state/base", BaseState)
 TACTILE_LEFT: Final = Topic("sense/tactile/left", Tactile)

@@ -271,6 +271,15 @@ class SimService(Service[SimConfig]):
         self.publish(m.TACTILE_RIGHT, msgs.tactile[1], sim_ns)
         self.publish(m.HAND_FORCE_LEFT, msgs.force[0], sim_ns)
         self.publish(m.HAND_FORCE_RIGHT, msgs.force[1], sim_ns)
+        self._publish_task(sim_ns)
+
+    def _publish_task(self, sim_ns: int) -> None:
+        priv = self.physics.privileged_state()
+        names = sorted({k.rsplit("_", 1)[0] for k in priv if k.endswith("_pos")})
+        if not names:
+            return
+        poses = np.array([np.concatenate([priv[f"{n}_pos"], priv[f"{n}_quat"]]) for n in names])
+        self.publish(m.SIM_TASK, m.TaskState(names=",".join(names).encode(), poses=poses), sim_ns)
 
     def _publish_cameras(self, sim_ns: int) -> None:
         frames = self.physics.renderer.render_all(self.physics.data, self.cfg.cameras)
