@@ -115,6 +115,17 @@ class HandCommand(Message):
     keypoints = Field("<f8", (2, N_KEYPOINTS, 3))
 
 
+class OperatorFrame(Message):
+    """Operator-level motion in the VR frame (what teleop maps; recorded for replay)."""
+
+    head_pos = Field("<f8", (3,))
+    head_quat = Field("<f8", (4,), "w x y z")
+    wrist_pos = Field("<f8", (2, 3), "left, right")
+    wrist_quat = Field("<f8", (2, 4))
+    keypoints = Field("<f8", (2, N_KEYPOINTS, 3), "in each wrist frame [m]")
+    joystick = Field("<f8", (3,), "vx, vy, wz in [-1, 1]")
+
+
 # -- joint targets ---------------------------------------------------------------------
 
 
@@ -194,6 +205,7 @@ CAMERA_WRIST_RIGHT: Final = Topic("camera/wrist_right", Image)
 CMD_BODY: Final = Topic("cmd/body", BodyCommand)
 CMD_WRIST: Final = Topic("cmd/wrist", WristCommand)
 CMD_HAND: Final = Topic("cmd/hand", HandCommand)
+TELEOP_OPERATOR: Final = Topic("teleop/operator", OperatorFrame)
 TARGET_LOWER: Final = Topic("target/lower", LowerTarget)
 TARGET_UPPER: Final = Topic("target/upper", UpperTarget)
 TARGET_HAND: Final = Topic("target/hand", HandTarget)

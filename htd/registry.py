@@ -13,6 +13,7 @@ SERVICES: dict[str, str] = {
     "listener": "services.demo.service:Listener",
     "sim": "services.sim.service:SimService",
     "hold": "services.sim.hold:HoldService",
+    "teleop": "services.teleop.service:TeleopService",
 }
 
 

@@ -1,0 +1,1 @@
+"""Teleoperation: operator sources, the VR-to-robot mapping and the teleop service."""

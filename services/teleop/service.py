@@ -1,0 +1,145 @@
+"""The teleop service: operator motion -> mapping -> cmd/body, cmd/wrist, cmd/hand at 50 Hz.
+
+It also publishes the operator stream itself on `teleop/operator` (recorded, and what the
+replay operator plays back). On every episode start it resets its operator with the
+episode's seed; an operator with nothing to say leaves the commands unpublished, so the
+controllers' stale-command rule applies.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from common import messages as m
+from common.config import ConfigError
+from common.service import Service, ServiceConfig, Tick
+
+from .mapping import MappingConfig, OperatorSample, Pose, calibrate, map_operator
+from .operators import SCRIPTED, Context, KeyboardOperator, Operator, ReplayOperator
+
+log = logging.getLogger("htd.teleop")
+
+
+@dataclass(frozen=True)
+class TeleopConfig(ServiceConfig):
+    rate_hz: float = 50.0
+    operator: Literal["scripted", "replay", "keyboard"] = "scripted"
+    task: str = "insert_t"
+    replay_file: str = ""  # MCAP file with a teleop/operator stream
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.operator == "scripted" and self.task not in SCRIPTED:
+            raise ConfigError(
+                f"task: no scripted operator for {self.task!r}; valid: "
+                f"{', '.join(sorted(SCRIPTED))}"
+            )
+        if self.operator == "replay" and not self.replay_file:
+            raise ConfigError("replay_file: needed with operator = 'replay'")
+
+
+def frame_to_sample(f: m.OperatorFrame) -> OperatorSample:
+    wrists = (
+        Pose(np.array(f.wrist_pos[0]), np.array(f.wrist_quat[0])),
+        Pose(np.array(f.wrist_pos[1]), np.array(f.wrist_quat[1])),
+    )
+    return OperatorSample(
+        Pose(np.array(f.head_pos), np.array(f.head_quat)),
+        wrists,
+        np.array(f.keypoints),
+        np.array(f.joystick),
+    )
+
+
+def sample_to_frame(s: OperatorSample) -> m.OperatorFrame:
+    return m.OperatorFrame(
+        head_pos=s.head.pos,
+        head_quat=s.head.quat,
+        wrist_pos=np.array([w.pos for w in s.wrists]),
+        wrist_quat=np.array([w.quat for w in s.wrists]),
+        keypoints=s.keypoints,
+        joystick=s.joystick,
+    )
+
+
+def load_replay(path: str, robot: str) -> list[OperatorSample]:
+    from mcap.reader import make_reader
+
+    key = f"htd/{robot}/{m.TELEOP_OPERATOR.suffix}"
+    with open(path, "rb") as f:
+        frames = [
+            m.OperatorFrame.decode(msg.data)
+            for _, ch, msg in make_reader(f).iter_messages(topics=[key])
+        ]
+    if not frames:
+        raise ConfigError(f"replay_file: {path} has no {key} messages")
+    return [frame_to_sample(x) for x in frames]
+
+
+def _stdin_keys() -> str | None:
+    import select
+
+    if sys.stdin.isatty() and select.select([sys.stdin], [], [], 0)[0]:
+        return sys.stdin.read(1)
+    return None
+
+
+class TeleopService(Service[TeleopConfig]):
+    name = "teleop"
+    config_type = TeleopConfig
+
+    def setup(self) -> None:
+        cfg = self.cfg
+        self.operator: Operator = self._make_operator()
+        self.calibration = calibrate(Pose(np.array([0.0, 0.0, 1.6]), np.array([1.0, 0, 0, 0])))
+        sync = 50.0 if cfg.clock == "lockstep" else None
+        self.base = self.input(m.BASE, deadline_s=0.1, sync_hz=sync)
+        self.task = self.input(m.SIM_TASK, deadline_s=0.1)
+        self.events = self.bus.subscriber(m.EPISODE, mode="fifo")
+        self.t0_ns: int | None = None
+        self.episode = -1
+        self.sent = 0
+        self.invalid = 0
+
+    def _make_operator(self) -> Operator:
+        cfg = self.cfg
+        if cfg.operator == "scripted":
+            return SCRIPTED[cfg.task](cfg.mapping)
+        if cfg.operator == "replay":
+            return ReplayOperator(load_replay(cfg.replay_file, cfg.bus.robot), cfg.rate_hz)
+        return KeyboardOperator(cfg.mapping, _stdin_keys)
+
+    def detail(self) -> str:
+        return (
+            f"{self.cfg.operator} ep={self.episode} sent={self.sent} "
+            f"invalid={self.invalid} done={self.operator.done()} {super().detail()}"
+        ).strip()
+
+    def step(self, tick: Tick) -> None:
+        while (ev := self.events.try_recv()) is not None:
+            if int(ev.event) == 0:
+                self.operator.reset(int(ev.seed))
+                self.t0_ns, self.episode = ev.sim_ns, int(ev.episode)
+        if self.t0_ns is None:
+            return  # no episode yet
+        latest = {"state/base": self.base.msg, "sim/task": self.task.msg}
+        sample = self.operator.sample(Context(latest, (tick.sim_ns - self.t0_ns) / 1e9))
+        if sample is None:
+            return
+        try:
+            body, wrist, hand = map_operator(sample, self.calibration, self.cfg.mapping)
+        except ValueError as e:
+            self.invalid += 1
+            log.warning("operator sample dropped: %s", e)
+            return
+        self.publish(m.TELEOP_OPERATOR, sample_to_frame(sample))
+        self.publish(m.CMD_BODY, body)
+        self.publish(m.CMD_WRIST, wrist)
+        self.publish(m.CMD_HAND, hand)
+        self.sent += 1
