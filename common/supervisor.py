@@ -97,11 +97,11 @@ def load_profile(name_or_path: str, overrides: list[str] | None = None) -> Profi
     data = merge(load_toml(path), parse_overrides(overrides or []))
     data.setdefault("name", path.stem)
     profile = from_dict(Profile, data)
-    _check_service_configs(profile)
+    check_service_configs(profile)
     return profile
 
 
-def _check_service_configs(profile: Profile) -> None:
+def check_service_configs(profile: Profile) -> None:
     """Build every service's config now, so a mistake stops `htd up` before any start."""
     from htd.registry import service_class
 
@@ -148,9 +148,16 @@ class Supervisor:
             cfg,
         ]
 
-    def up(self, duration: float | None = None) -> int:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: setattr(self, "_stop", True))
+    def stop(self) -> None:
+        """Ask `up` to bring everything down (thread-safe)."""
+        self._stop = True
+
+    def up(self, duration: float | None = None, install_signals: bool = True) -> int:
+        """Start the profile, watch it until stopped (signal, `stop()` or `duration` [s]),
+        then stop everything. Returns 0, or 1 if a service's dependencies never came up."""
+        if install_signals:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: self.stop())
         t_end = time.monotonic() + duration if duration else float("inf")
         try:
             with ZenohBus(self.profile.bus) as bus:

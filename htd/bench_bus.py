@@ -182,8 +182,15 @@ def _ping(cfg: BusConfig, round_trips: int, warmup: int) -> dict[str, Any]:
     return {"results": results}
 
 
-def main(as_json: bool = True, round_trips: int = 2000) -> int:
-    out = run(round_trips)
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="htd bench bus")
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--round-trips", type=int, default=2000)
+    args = ap.parse_args(argv)
+    as_json = args.json
+    out = run(args.round_trips)
     if as_json:
         print(json.dumps(out))
     else:
@@ -200,4 +207,4 @@ if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "--echo":
         echo(sys.argv[2])
     else:
-        sys.exit(main())
+        sys.exit(main(sys.argv[1:]))

@@ -100,17 +100,78 @@ def cmd_ps(args: argparse.Namespace) -> int:
     return tools.ps(_bus_cfg(args), args.wait, args.json)
 
 
+BENCHES = {
+    "bus": "htd.bench_bus",
+    "sim": "services.sim.bench",
+    "ik": "services.ik.bench",
+    "retarget": "services.retarget.bench",
+    "lbc": "services.lbc.bench",
+    "recorder": "services.recorder.bench",
+    "train": "training.bench",
+}
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
-    if args.what == "bus":
-        from htd.bench_bus import main as bench_bus
+    import importlib
 
-        return bench_bus(args.json, args.round_trips)
-    if args.what == "sim":
-        from services.sim.bench import run_bench
+    if args.what not in BENCHES:
+        raise ConfigError(f"bench: unknown benchmark {args.what!r}; valid: {', '.join(BENCHES)}")
+    mod = importlib.import_module(BENCHES[args.what])
+    rest = list(args.rest)
+    if args.json and "--json" not in rest:
+        rest.insert(0, "--json")
+    return int(mod.main(rest) or 0)
 
-        print(json.dumps(run_bench()))
-        return 0
-    raise ConfigError(f"bench: unknown benchmark {args.what!r}; valid: bus, sim")
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from services.recorder.cli import record_main
+
+    return record_main(
+        _bus_cfg(args),
+        args.out,
+        include=args.include or ("**",),
+        exclude=args.exclude or (),
+        duration=args.duration,
+        split=args.split,
+        operator=args.operator,
+    )
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    from htd.collect import collect_main
+
+    return collect_main(
+        task=args.task,
+        episodes=args.episodes,
+        out=args.out,
+        seed=args.seed,
+        profile=args.profile,
+        replay=args.replay,
+        overrides=args.set or [],
+        as_json=args.json,
+    )
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from services.viewer.cli import view_main
+
+    return int(
+        view_main(
+            _bus_cfg(args),
+            source=args.source,
+            save=args.save,
+            serve=args.serve,
+            port=args.port,
+            duration=args.duration,
+            image_hz=args.image_hz,
+        )
+    )
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from training.cli import train_main
+
+    return int(train_main(args.rest))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -163,11 +224,51 @@ def build_parser() -> argparse.ArgumentParser:
     _add_bus_args(p)
     p.set_defaults(func=cmd_ps)
 
-    p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", help="bus, sim")
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--round-trips", type=int, default=2000)
+    p = sub.add_parser("bench", help="benchmarks: " + ", ".join(BENCHES))
+    p.add_argument("what", help=", ".join(BENCHES))
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("rest", nargs=argparse.REMAINDER, help="the benchmark's own options")
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("record", help="record the bus to MCAP (one file per episode)")
+    p.add_argument("--out", default="recordings")
+    p.add_argument("--include", action="append", help="key expression (repeatable)")
+    p.add_argument("--exclude", action="append", help="key expression (repeatable)")
+    p.add_argument("--split", default="episode", help="episode or none")
+    p.add_argument("--operator", default="", help="who operated, stored in the files")
+    p.add_argument("--duration", type=float, default=None)
+    _add_bus_args(p)
+    p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("collect", help="collect episodes with a scripted operator (lockstep)")
+    p.add_argument("--task", default="insert_t")
+    p.add_argument("--episodes", type=int, default=2)
+    p.add_argument("--out", default="recordings")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--profile", default="collect")
+    p.add_argument("--replay", default=None, help="MCAP with an operator stream to replay")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="SERVICE.KEY=VALUE",
+        help="service config override, e.g. sim.width=96",
+    )
+    p.add_argument("--json", action="store_true", help="print a JSON summary at the end")
+    p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser("view", help="rerun viewer: live from the bus or from an MCAP file")
+    p.add_argument("source", nargs="?", default=None, help="MCAP file (default: live)")
+    p.add_argument("--save", default=None, help="write an .rrd file instead of a viewer")
+    p.add_argument("--serve", action="store_true", help="serve the web viewer on loopback")
+    p.add_argument("--port", type=int, default=9090)
+    p.add_argument("--duration", type=float, default=None)
+    p.add_argument("--image-hz", type=float, default=10.0)
+    _add_bus_args(p)
+    p.set_defaults(func=cmd_view)
+
+    p = sub.add_parser("train", help="train a policy (see `htd train --help`)")
+    p.add_argument("rest", nargs=argparse.REMAINDER)
+    p.set_defaults(func=cmd_train)
     return ap
 
 

@@ -1,0 +1,126 @@
+"""`htd collect`: run the collect profile under the supervisor and record N episodes.
+
+The supervisor runs in a thread of this process; this thread watches the sim's episode
+events and prints each finished episode's success and score, with a progress bar, until N
+episodes have ended, then stops everything.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from common.bus import ZenohBus
+from common.config import ConfigError, parse_overrides
+from common.messages import EPISODE
+from common.supervisor import Profile, Supervisor, check_service_configs, load_profile
+from common.wire import text
+
+
+def _with_overrides(profile: Profile, over: dict[str, dict[str, Any]]) -> Profile:
+    specs = {s.name: s for s in profile.service}
+    for name in over:
+        if name not in specs:
+            raise ConfigError(f"--set {name}.*: no service {name!r}; valid: {', '.join(specs)}")
+    services = tuple(
+        dataclasses.replace(s, config={**s.config, **over.get(s.name, {})}) for s in profile.service
+    )
+    return dataclasses.replace(profile, service=services)
+
+
+def build_profile(
+    profile: str, task: str, seed: int, out: str, replay: str | None, overrides: list[str]
+) -> Profile:
+    base = load_profile(profile)
+    names = {s.name for s in base.service}
+    defaults: dict[str, dict[str, Any]] = {
+        "sim": {"task": task, "seed": seed},
+        "recorder": {"out_dir": str(Path(out).resolve())},
+        "teleop": {"task": task},
+    }
+    if replay:
+        defaults["teleop"] |= {"operator": "replay", "replay_file": str(Path(replay).resolve())}
+    over = {k: v for k, v in defaults.items() if k in names}
+    for name, cfg in parse_overrides(overrides).items():
+        if not isinstance(cfg, dict):
+            raise ConfigError(f"--set {name}: expected SERVICE.KEY=VALUE")
+        over.setdefault(name, {}).update(cfg)
+    p = _with_overrides(base, over)
+    check_service_configs(p)
+    return p
+
+
+def _bar(done: int, total: int, width: int = 24) -> str:
+    filled = int(width * done / max(total, 1))
+    return "[" + "#" * filled + "." * (width - filled) + f"] {done}/{total}"
+
+
+def collect_main(
+    task: str,
+    episodes: int,
+    out: str,
+    seed: int = 0,
+    profile: str = "collect",
+    replay: str | None = None,
+    overrides: list[str] | None = None,
+    as_json: bool = False,
+    timeout_s: float | None = None,
+) -> int:
+    if episodes < 1:
+        raise ConfigError(f"--episodes: {episodes} must be >= 1")
+    prof = build_profile(profile, task, seed, out, replay, overrides or [])
+    Path(out).mkdir(parents=True, exist_ok=True)
+    sup = Supervisor(prof)
+    results: list[dict[str, Any]] = []
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with ZenohBus(prof.bus) as bus:
+        events = bus.subscriber(EPISODE, mode="fifo")
+        thread = threading.Thread(target=sup.up, kwargs={"install_signals": False}, daemon=True)
+        thread.start()
+        t0 = time.monotonic()
+        print(f"collecting {episodes} {task} episodes into {out}", file=sys.stderr)
+        while len(results) < episodes and not stop.is_set() and thread.is_alive():
+            if timeout_s is not None and time.monotonic() - t0 > timeout_s:
+                print("collect: timed out", file=sys.stderr)
+                break
+            ev = events.recv(timeout=0.2)
+            if ev is None or int(ev.event) != 1 or text(ev.reason) == "shutdown":
+                continue
+            r = {
+                "episode": int(ev.episode),
+                "seed": int(ev.seed),
+                "success": bool(ev.success),
+                "score": round(float(ev.score), 3),
+                "reason": text(ev.reason),
+            }
+            results.append(r)
+            print(
+                f"{_bar(len(results), episodes)} seed {r['seed']}: "
+                f"{'success' if r['success'] else 'fail'} score {r['score']:.2f} "
+                f"({r['reason']})",
+                file=sys.stderr,
+                flush=True,
+            )
+        sup.stop()
+        thread.join(timeout=60)
+    n_ok = sum(r["success"] for r in results)
+    summary = {
+        "task": task,
+        "episodes": len(results),
+        "success_rate": n_ok / len(results) if results else 0.0,
+        "out": out,
+        "per_episode": results,
+    }
+    if as_json:
+        print(json.dumps(summary))
+    else:
+        print(f"{n_ok}/{len(results)} successful; recordings in {out}", file=sys.stderr)
+    return 0 if len(results) == episodes else 1
