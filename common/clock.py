@@ -101,6 +101,8 @@ class LockstepDriver:
         self._answered: dict[str, int] = {n: -1 for n in required}
         self.timeouts: dict[str, int] = {n: 0 for n in required}
         self._msg = Clock()
+        self._alive = bus.watch_alive() if hasattr(bus, "watch_alive") else None
+        self._seen: set[str] = set()
 
     def wait_for_services(self, timeout_s: float = 30.0, settle_s: float = 0.3) -> set[str]:
         """Wait until every required service shows its liveliness token; return the
@@ -123,6 +125,19 @@ class LockstepDriver:
         self._msg.dt_ns[...] = self.dt_ns
         self._clock.put(self._msg, sim_ns=step * self.dt_ns)
         waiting = set(self.due(step))
+        if self._alive is not None and waiting:
+            # a service that was up and whose token is gone will not answer: no waiting
+            alive = self._alive.poll()
+            self._seen |= alive
+            gone = {n for n in waiting if n in self._seen and n not in alive}
+            if gone:
+                waiting -= gone
+                for name in gone:
+                    self.timeouts[name] += 1
+                if not waiting:
+                    return TickResult(step, tuple(sorted(gone)))
+        else:
+            gone = set()
         deadline = time.perf_counter() + self.timeout_s
         while waiting:
             for name in list(waiting):
@@ -133,10 +148,10 @@ class LockstepDriver:
             if waiting and time.perf_counter() > deadline:
                 for name in waiting:
                     self.timeouts[name] += 1
-                return TickResult(step, tuple(sorted(waiting)))
+                return TickResult(step, tuple(sorted(waiting | gone)))
             if waiting:
                 time.sleep(0.00002)
-        return TickResult(step, ())
+        return TickResult(step, tuple(sorted(gone)))
 
 
 __all__ = ["Ack", "LockstepDriver", "RateClock", "Schedule", "TickResult"]

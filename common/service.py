@@ -100,6 +100,10 @@ class Service(Generic[C]):
 
     name: str = "service"
     config_type: ClassVar[type[ServiceConfig]] = ServiceConfig
+    #: False for services with their own loop that do not tick on `clock` (the sim, which
+    #: owns time; the recorder): they get no clock subscriber, since a fifo subscriber that
+    #: nobody drains would block every publisher of that key once full.
+    ticks_on_clock: ClassVar[bool] = True
 
     def __init__(self, cfg: C, bus: Any, name: str | None = None) -> None:
         self.cfg = cfg
@@ -129,6 +133,12 @@ class Service(Generic[C]):
     def detail(self) -> str:
         """Free text for `htd ps` (default: the stale inputs)."""
         return ("stale: " + ",".join(self._stale_now)) if self._stale_now else ""
+
+    def counters(self) -> tuple[int, int]:
+        """(malformed buffers dropped, messages lost) for `htd ps`; by default summed over
+        the declared inputs. A service with inputs of its own overrides this."""
+        bad = sum(sum(i.sub.counters.bad.values()) for i in self.inputs)
+        return bad, sum(i.sub.counters.lost for i in self.inputs)
 
     def input(
         self, topic: Topic, deadline_s: float = 0.1, sync_hz: float | None = None
@@ -173,9 +183,10 @@ class Service(Generic[C]):
         self._rate_window: tuple[float, int] = (time.perf_counter(), 0)
         lockstep = self.cfg.clock == "lockstep"
         # every subscriber exists before the token: whoever sees the token can rely on them
-        self._clock_in: Subscriber[Clock] = self.bus.subscriber(
-            CLOCK, mode="fifo" if lockstep else "latest", depth=4096
-        )
+        if self.ticks_on_clock:
+            self._clock_in: Subscriber[Clock] = self.bus.subscriber(
+                CLOCK, mode="fifo" if lockstep else "latest", depth=4096
+            )
         self.bus.declare_token(self.name)
         log.info("%s up (%s, %.1f Hz)", self.name, self.cfg.clock, self.cfg.rate_hz)
         try:
@@ -273,8 +284,7 @@ class Service(Generic[C]):
         s.ticks[...] = self.ticks
         s.rate_hz[...] = rate
         s.overruns[...] = self.overruns
-        s.bad_msgs[...] = sum(sum(i.sub.counters.bad.values()) for i in self.inputs)
-        s.lost_msgs[...] = sum(i.sub.counters.lost for i in self.inputs)
+        s.bad_msgs[...], s.lost_msgs[...] = self.counters()
         s.stale[...] = self.stale
         s.detail[...] = self.detail().encode()[:256]
         self._status.put(s, self._tick.sim_ns)

@@ -171,6 +171,7 @@ class Supervisor:
                     ", ".join(c.spec.name for c in self.children),
                 )
                 while not self._stop and time.monotonic() < t_end:
+                    watcher.poll()  # keep draining liveliness events
                     self._watch()
                     time.sleep(0.05)
         finally:

@@ -14,6 +14,10 @@ SERVICES: dict[str, str] = {
     "sim": "services.sim.service:SimService",
     "hold": "services.sim.hold:HoldService",
     "teleop": "services.teleop.service:TeleopService",
+    "lbc": "services.lbc.service:LBCService",
+    "ik": "services.ik.service:IKService",
+    "retarget": "services.retarget.service:RetargetService",
+    "recorder": "services.recorder.service:RecorderService",
 }
 
 

@@ -60,3 +60,33 @@ class Sleeper(Service[NodeConfig]):
 
     def step(self, tick: Tick) -> None:
         np.zeros(1)
+
+
+@dataclass(frozen=True)
+class CommanderConfig(ServiceConfig):
+    wrist_pos: tuple[tuple[float, float, float], ...] = ((0.3, 0.2, 0.05), (0.3, -0.2, 0.05))
+    wrist_quat: tuple[tuple[float, float, float, float], ...] = ((1, 0, 0, 0), (1, 0, 0, 0))
+    hands: tuple[str, str] = ("open", "open")  # named keypoint poses of each hand
+
+
+class Commander(Service[CommanderConfig]):
+    """Publishes constant cmd/wrist and cmd/hand every tick (a lockstep commander)."""
+
+    name = "commander"
+    config_type = CommanderConfig
+
+    def setup(self) -> None:
+        from common.messages import HandCommand, WristCommand
+        from services.retarget.keypoints import named_poses
+
+        kp = [named_poses(s)[n] for s, n in zip(("left", "right"), self.cfg.hands, strict=True)]
+        self.wrist = WristCommand(
+            pos=np.array(self.cfg.wrist_pos), quat=np.array(self.cfg.wrist_quat)
+        )
+        self.hand = HandCommand(keypoints=np.array(kp))
+
+    def step(self, tick: Tick) -> None:
+        from common.messages import CMD_HAND, CMD_WRIST
+
+        self.publish(CMD_WRIST, self.wrist)
+        self.publish(CMD_HAND, self.hand)

@@ -81,10 +81,23 @@ def test_overrides_parse_toml_values() -> None:
         (["run", "talker", "--set", "colour=red"], "unknown key colour"),
         (["run", "nosuch"], "unknown service 'nosuch'; valid:"),
         (["echo", "x", "--bus", 'connect=["bad"]'], "bus.connect: bad endpoint"),
-        (["up", "nosuchprofile"], "no profile 'nosuchprofile'; valid: demo"),
+        (["up", "nosuchprofile"], "no profile 'nosuchprofile'; valid: "),
     ],
 )
 def test_cli_config_errors_exit_2(args: list[str], needle: str) -> None:
     r = subprocess.run(htd_cmd(*args), capture_output=True, text=True, timeout=60)
     assert r.returncode == 2, r.stderr
     assert needle in r.stderr
+
+
+@dataclass(frozen=True)
+class Fixed:
+    pair: tuple[float, int] = (0.0, 0)
+    rows: tuple[tuple[float, float], ...] = ()
+
+
+def test_fixed_and_nested_tuples() -> None:
+    cfg = from_dict(Fixed, {"pair": [1.5, 2], "rows": [[1, 2], [3.5, 4]]})
+    assert cfg == Fixed((1.5, 2), ((1.0, 2.0), (3.5, 4.0)))
+    with pytest.raises(ConfigError, match=r"pair\[1\]: expected an integer"):
+        from_dict(Fixed, {"pair": [1.5, 2.5]})

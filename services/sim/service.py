@@ -70,6 +70,7 @@ class SimConfig(ServiceConfig):
 class SimService(Service[SimConfig]):
     name = "sim"
     config_type = SimConfig
+    ticks_on_clock = False
 
     def setup(self) -> None:
         cfg = self.cfg

@@ -1,0 +1,204 @@
+"""LBC tracking benchmark: `python -m services.lbc.bench --json [--backend model|rl]`.
+
+Several free-base robots (Physics instances, split over worker processes) run the LBC at
+50 Hz over 200 Hz physics for a fixed number of steps. Commands are drawn uniformly from the
+command ranges (DESIGN §5) and redrawn every `resample_s`; the arms follow smooth random
+trajectories (minimum-jerk between random waypoints inside the joint limits). Metrics are
+those of `metrics.py`, averaged over every step and robot (as in the paper); a robot that
+falls is counted, reset and continues.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import time
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from common import robot
+
+from .backend import Backend, Proprio
+from .commands import HIGH, LOW, Command, sample_command
+from .metrics import METRICS, Accumulator, step_errors
+
+STEPS_PER_TICK = 4  # 200 Hz physics / 50 Hz control
+
+
+class BenchArgs(NamedTuple):
+    backend: str
+    checkpoint: str
+    env_ids: tuple[int, ...]
+    steps: int
+    resample_steps: int
+    seed: int
+    velocity: str  # "sample" or "zero"
+    arm_fraction: float
+
+
+class ArmMotion:
+    """Minimum-jerk moves between random arm postures, each `period_s` long."""
+
+    def __init__(self, rng: np.random.Generator, rng_limits: np.ndarray, fraction: float,
+                 period_s: float = 1.5) -> None:  # fmt: skip
+        self.rng, self.period = rng, period_s
+        default = np.array(robot.DEFAULT_POSE[robot.UPPER])
+        half = fraction * (rng_limits[:, 1] - rng_limits[:, 0]) / 2
+        self.lo = np.maximum(default - half, rng_limits[:, 0])
+        self.hi = np.minimum(default + half, rng_limits[:, 1])
+        self.a = default
+        self.b = self._draw()
+        self.t0 = 0.0
+
+    def _draw(self) -> np.ndarray:
+        return self.rng.uniform(self.lo, self.hi)
+
+    def __call__(self, t: float) -> np.ndarray:
+        while t - self.t0 >= self.period:
+            self.a, self.b, self.t0 = self.b, self._draw(), self.t0 + self.period
+        s = (t - self.t0) / self.period
+        return self.a + (self.b - self.a) * (10 * s**3 - 15 * s**4 + 6 * s**5)
+
+
+def _make_backend(name: str, checkpoint: str, lm: Any) -> Backend:
+    if name == "rl":
+        from .rl import RLBackend
+
+        return RLBackend(checkpoint)
+    from .model_based import ModelBasedLBC
+
+    return ModelBasedLBC(lm=lm)
+
+
+def _draw_command(rng: np.random.Generator, velocity: str) -> Command:
+    c = sample_command(rng, LOW, HIGH)
+    return c._replace(vx=0.0, vy=0.0, wz=0.0) if velocity == "zero" else c
+
+
+def _run_envs(args: BenchArgs) -> dict[str, Any]:
+    from services.sim.model import ModelConfig
+    from services.sim.physics import Physics, PhysicsConfig
+
+    from .kinematics import build_lbc_model
+
+    lm = build_lbc_model() if args.backend == "model" else None
+    pcfg = PhysicsConfig(model=ModelConfig(fixed_base=False, tactile=False), task=None)
+    acc, settled = Accumulator(), Accumulator()
+    falls, t_ctrl, n_ctrl = 0, 0.0, 0
+    for env in args.env_ids:
+        rng = np.random.default_rng([args.seed, env])
+        sim = Physics(pcfg)
+        sim.reset(int(rng.integers(1 << 31)))
+        lbc = _make_backend(args.backend, args.checkpoint, lm)
+        arms = ArmMotion(rng, sim.index.body_ctrl_range[robot.UPPER], args.arm_fraction)
+        torso = sim.index.torso_body
+        lbc.reset(Proprio.from_sim(sim.state()))
+        cmd = _draw_command(rng, args.velocity)
+        since = 0
+        for k in range(args.steps):
+            if k and k % args.resample_steps == 0:
+                cmd, since = _draw_command(rng, args.velocity), 0
+            s = sim.state()
+            t0 = time.perf_counter()
+            q = lbc.act(cmd, Proprio.from_sim(s))
+            t_ctrl += time.perf_counter() - t0
+            n_ctrl += 1
+            sim.set_targets(lower=q, upper=arms(k * 0.02))
+            for _ in range(STEPS_PER_TICK):
+                sim.step()
+            s = sim.state()
+            if s.fallen or not s.healthy:
+                falls += 1
+                sim.reset(int(rng.integers(1 << 31)))
+                lbc.reset(Proprio.from_sim(sim.state()))
+                continue
+            e = step_errors(cmd.as_array(), s.base_quat, s.base_lin_vel, s.base_ang_vel,
+                            s.torso_quat, float(sim.data.xpos[torso, 2]))  # fmt: skip
+            acc.add(e)
+            since += 1
+            if since > 50:  # 1 s after each new command
+                settled.add(e)
+        sim.close()
+    return {"acc": acc, "settled": settled, "falls": falls, "t_ctrl": t_ctrl, "n_ctrl": n_ctrl}
+
+
+def run_bench(
+    backend: str = "model",
+    envs: int = 8,
+    steps: int = 1000,
+    resample_s: float = 4.0,
+    seed: int = 0,
+    workers: int = 2,
+    checkpoint: str = "",
+    velocity: str = "sample",
+    arm_fraction: float = 0.25,
+) -> dict[str, Any]:
+    """Run the benchmark; returns the metrics (means over steps and robots) and counts.
+
+    velocity: "sample" draws vx, vy, wz from their ranges like the other fields; "zero"
+    holds them at 0. fall_rate = falls per commanded segment (envs * steps / resample).
+    """
+    if velocity not in ("sample", "zero"):
+        raise ValueError(f"velocity {velocity!r}; valid: 'sample', 'zero'")
+    resample = max(1, round(resample_s * 50))
+    ids = list(range(envs))
+    chunks = [tuple(ids[i::workers]) for i in range(min(workers, envs))]
+    jobs = [BenchArgs(backend, checkpoint, c, steps, resample, seed, velocity, arm_fraction)
+            for c in chunks]  # fmt: skip
+    t0 = time.perf_counter()
+    if len(jobs) == 1:
+        results = [_run_envs(jobs[0])]
+    else:
+        with mp.get_context("spawn").Pool(len(jobs)) as pool:
+            results = pool.map(_run_envs, jobs)
+    acc, settled = Accumulator(), Accumulator()
+    for r in results:
+        for mine, theirs in ((acc, r["acc"]), (settled, r["settled"])):
+            mine.n += theirs.n
+            mine._sum += theirs._sum
+            mine._sq += theirs._sq
+    falls = sum(r["falls"] for r in results)
+    n_ctrl = sum(r["n_ctrl"] for r in results)
+    out: dict[str, Any] = {"backend": backend, "envs": envs, "steps": steps}
+    out |= {k: round(v, 4) for k, v in acc.mean().items()}
+    out["fall_rate"] = round(falls / max(1, envs * steps / resample), 4)
+    out["falls"] = falls
+    out["std"] = {k: round(v, 4) for k, v in acc.std().items()}
+    out["settled"] = {k: round(v, 4) for k, v in settled.mean().items()}
+    out["velocity"] = velocity
+    out["resample_s"] = resample_s
+    out["control_ms"] = round(1e3 * sum(r["t_ctrl"] for r in results) / max(1, n_ctrl), 3)
+    out["wall_s"] = round(time.perf_counter() - t0, 1)
+    assert set(METRICS) <= set(out)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m services.lbc.bench", description=__doc__)
+    ap.add_argument("--backend", choices=("model", "rl"), default="model")
+    ap.add_argument("--checkpoint", default="")
+    ap.add_argument("--envs", type=int, default=8)
+    ap.add_argument("--steps", type=int, default=1000, help="50 Hz steps per robot")
+    ap.add_argument("--resample-s", type=float, default=4.0)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--velocity", choices=("sample", "zero"), default="sample")
+    ap.add_argument("--arm-fraction", type=float, default=0.25)
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    a = ap.parse_args(argv)
+    if a.backend == "rl" and not a.checkpoint:
+        ap.error("--backend rl needs --checkpoint DIR")
+    res = run_bench(a.backend, a.envs, a.steps, a.resample_s, a.seed, a.workers, a.checkpoint,
+                    a.velocity, a.arm_fraction)  # fmt: skip
+    if a.json:
+        print(json.dumps(res))
+    else:
+        for k, v in res.items():
+            print(f"{k:>10}: {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,342 @@
+"""The `model` backend: whole-body differential IK + quasi-static torque feed-forward + DCM
+balance feedback, all on the shared MuJoCo model, no training.
+
+Each 50 Hz tick:
+
+1. IK (mink, daqp): a reference configuration `q_ref` (free base + 29 joints, the arms set
+   to their measured angles and frozen) is moved one velocity-limited step towards: both
+   feet at their anchored stance poses, the torso orientation (commanded roll/pitch/yaw in
+   the feet heading frame), the torso height, the centre of mass over the sole midpoint, and
+   a posture regulariser.
+2. Balance: the measured COM and COM velocity give the divergent component of motion
+   xi = c + c'/omega; the desired centre of pressure is p = c_ref + (1 + k)(xi - c_ref),
+   clipped to the support polygon; it is split between the feet (closer foot carries more).
+3. Feed-forward: the joint torques that hold `q_ref` against gravity with those foot forces,
+   tau = g(q_ref) - sum_i J_i(p_i)^T f_i, become position offsets tau / kp, because the sim
+   tracks targets with a PD of stiffness kp (DESIGN §4b). Target = q_ref + tau / kp.
+4. A slow integrator on the measured torso roll/pitch/yaw and height removes the remaining
+   steady-state error (PD sag the model does not predict).
+
+Velocity commands (walking) are handled by `stepping.py` when `walk=True`; see docs/lbc.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mink
+import mujoco
+import numpy as np
+
+from common import robot
+
+from .backend import Proprio
+from .commands import Command
+from .kinematics import LBCModel, build_lbc_model, foot_pose, set_state
+from .metrics import heading, mat_from_xyz, quat_to_mat, rot_z, torso_rpy
+
+GRAVITY = 9.81
+_LOWER_KP = np.array(robot.BODY_KP[robot.LOWER])
+_LOWER_EFFORT = np.array(robot.BODY_EFFORT_LIMIT[robot.LOWER])
+
+
+@dataclass(frozen=True)
+class ModelBackendConfig:
+    """Gains of the model backend. Costs are mink task weights; rates in [unit/s]."""
+
+    dt: float = 0.02  # control period [s]
+    foot_cost: float = 50.0
+    torso_cost: float = 5.0
+    height_cost: float = 20.0
+    com_cost: float = 50.0
+    heading_cost: float = 10.0
+    pelvis_upright_cost: float = 0.5
+    posture_cost: float = 0.02
+    waist_posture_cost: float = 0.02
+    max_joint_vel: float = 3.0  # IK joint speed limit [rad/s]
+    height_rate: float = 0.4  # command rate limits [m/s], [rad/s]
+    angle_rate: float = 1.5
+    dcm_gain: float = 1.5  # k in p = c_ref + (1 + k)(xi - c_ref)
+    cop_margin: float = 0.015  # support polygon shrink [m]
+    com_offset_x: float = 0.0  # COM target ahead of the sole midpoint [m]
+    ki_angle: float = 2.0  # integrator gains [1/s]
+    ki_height: float = 2.0
+    i_angle_max: float = 0.15  # [rad]
+    i_height_max: float = 0.05  # [m]
+    feedforward: bool = True
+    # command governor: between heights govern_h [m], |roll| <= govern_roll and
+    # pitch >= govern_pitch [rad] grow linearly from the first value to the second
+    govern_h: tuple[float, float] = (0.35, 0.6)
+    govern_roll: tuple[float, float] = (0.3, 0.7)
+    govern_pitch: tuple[float, float] = (-0.1, -0.52)
+
+    def __post_init__(self) -> None:
+        if self.dt <= 0 or self.max_joint_vel <= 0:
+            raise ValueError("ModelBackendConfig: dt and max_joint_vel must be > 0")
+
+
+class _HeightTask(mink.Task):
+    """Height (world z) of a body's origin."""
+
+    k = 1
+
+    def __init__(self, body: int, cost: float) -> None:
+        super().__init__(cost=np.array([cost]), gain=1.0, lm_damping=0.0)
+        self.body = body
+        self.target = 0.0
+
+    def compute_error(self, configuration: mink.Configuration) -> np.ndarray:
+        return np.array([configuration.data.xpos[self.body, 2] - self.target])
+
+    def compute_jacobian(self, configuration: mink.Configuration) -> np.ndarray:
+        m, d = configuration.model, configuration.data
+        jacp = np.zeros((3, m.nv))
+        mujoco.mj_jacBody(m, d, jacp, None, self.body)
+        return jacp[2:3]
+
+
+class _HeadingTask(mink.Task):
+    """Heading (yaw of the x axis in the horizontal plane) of a body."""
+
+    k = 1
+
+    def __init__(self, body: int, cost: float) -> None:
+        super().__init__(cost=np.array([cost]), gain=1.0, lm_damping=0.0)
+        self.body = body
+        self.target = 0.0
+
+    def compute_error(self, configuration: mink.Configuration) -> np.ndarray:
+        rot = configuration.data.xmat[self.body].reshape(3, 3)
+        err = heading(rot) - self.target
+        return np.array([(err + np.pi) % (2 * np.pi) - np.pi])
+
+    def compute_jacobian(self, configuration: mink.Configuration) -> np.ndarray:
+        m, d = configuration.model, configuration.data
+        jacr = np.zeros((3, m.nv))
+        mujoco.mj_jacBody(m, d, None, jacr, self.body)
+        x = d.xmat[self.body].reshape(3, 3)[:, 0]
+        dx = np.cross(jacr.T, x).T  # d(x)/dq = omega x x
+        return ((x[0] * dx[1] - x[1] * dx[0]) / max(x[0] ** 2 + x[1] ** 2, 1e-6))[None]
+
+
+class ModelBasedLBC:
+    """Model-based whole-body controller (see the module docstring)."""
+
+    name = "model"
+
+    def __init__(self, cfg: ModelBackendConfig | None = None, lm: LBCModel | None = None):
+        self.cfg = cfg or ModelBackendConfig()
+        self.lm = lm or build_lbc_model()
+        m = self.lm.model
+        self.conf = mink.Configuration(m)
+        self.dm = mujoco.MjData(m)  # measured state
+        self.dd = mujoco.MjData(m)  # reference state, zero velocity (feed-forward)
+        self._build_tasks()
+        self.velocity_ignored = 0
+        self.ik_failures = 0
+        self.governed = 0
+        jr = self.lm.model.jnt_range[[self.lm.model.joint(n).id for n in robot.BODY_JOINTS]]
+        self._arm_range = (jr[robot.UPPER, 0] + 1e-4, jr[robot.UPPER, 1] - 1e-4)
+        self.q_ref: np.ndarray | None = None
+
+    # -- setup ---------------------------------------------------------------------------
+
+    def _build_tasks(self) -> None:
+        c, lm, m = self.cfg, self.lm, self.lm.model
+        self.feet_tasks = [
+            mink.FrameTask(m.body(f.body).name, "body", c.foot_cost, c.foot_cost) for f in lm.feet
+        ]
+        self.torso_task = mink.FrameTask("torso_link", "body", 0.0, c.torso_cost)
+        self.height_task = _HeightTask(lm.torso, c.height_cost)
+        self.heading_task = _HeadingTask(lm.pelvis, c.heading_cost)
+        self.com_task = mink.ComTask(cost=np.array([c.com_cost, c.com_cost, 0.0]))
+        cost = np.zeros(m.nv)
+        cost[lm.body_dof[:12]] = c.posture_cost
+        cost[lm.body_dof[12:15]] = c.waist_posture_cost
+        self.posture_task = mink.PostureTask(m, cost=cost)
+        q0 = np.zeros(m.nq)
+        q0[3] = 1.0
+        q0[lm.body_qpos] = robot.DEFAULT_POSE
+        self.posture_task.set_target(q0)
+        arm_dofs = lm.body_dof[robot.UPPER].tolist()
+        self.constraints = [mink.DofFreezingTask(m, dof_indices=arm_dofs)]
+        lower = {robot.BODY_JOINTS[i]: c.max_joint_vel for i in range(robot.N_LOWER)}
+        self.limits = [mink.ConfigurationLimit(m), mink.VelocityLimit(m, lower)]
+        self.pelvis_task = mink.FrameTask("pelvis", "body", 0.0, c.pelvis_upright_cost)
+        self.tasks = [*self.feet_tasks, self.pelvis_task, self.torso_task, self.height_task,
+                      self.heading_task, self.com_task, self.posture_task]  # fmt: skip
+
+    # -- Backend -------------------------------------------------------------------------
+
+    def reset(self, p: Proprio) -> None:
+        lm, m = self.lm, self.lm.model
+        self._measure(p)
+        self.q_ref = self.dm.qpos.copy()
+        self.anchors = []
+        for side in (0, 1):
+            pos, rot = foot_pose(lm, self.dm, side)
+            flat = rot_z(heading(rot))
+            pos = pos.copy()
+            pos[2] = 0.0  # flat floor at z = 0
+            body_pos = pos - flat @ lm.feet[side].sole
+            self.anchors.append((pos, flat))
+            self.feet_tasks[side].set_target(
+                mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(flat), body_pos)
+            )
+        self.yaw0 = float(np.arctan2(*(self._heading_vec()[::-1])))
+        rpy = torso_rpy(p.base_quat, p.torso_quat)
+        self.cmd_f = np.array([self.dm.xpos[lm.torso, 2], *rpy])  # height, roll, pitch, yaw
+        self.i_h = 0.0
+        self.i_rot = np.zeros(3)
+        self.last = np.array(self.q_ref[lm.body_qpos[robot.LOWER]])
+        del m
+
+    def act(self, cmd: Command, p: Proprio) -> np.ndarray:
+        if self.q_ref is None:
+            self.reset(p)
+        if cmd.moving:
+            self.velocity_ignored += 1
+        self._measure(p)
+        self._track_command(cmd, p)
+        self._solve_ik(p)
+        tau = self._feedforward() if self.cfg.feedforward else np.zeros(robot.N_LOWER)
+        assert self.q_ref is not None
+        q_lower = self.q_ref[self.lm.body_qpos[robot.LOWER]]
+        target = q_lower + np.clip(tau, -_LOWER_EFFORT, _LOWER_EFFORT) / _LOWER_KP
+        self.last = target
+        return target
+
+    def detail(self) -> str:
+        return (
+            f"model: velocity ignored {self.velocity_ignored} governed {self.governed} "
+            f"ik failures {self.ik_failures}"
+        )
+
+    # -- pieces --------------------------------------------------------------------------
+
+    def _measure(self, p: Proprio) -> None:
+        lm, m, d = self.lm, self.lm.model, self.dm
+        set_state(lm, d, p.q, p.base_pos, p.base_quat)
+        d.qvel[0:3] = p.base_lin_vel
+        d.qvel[3:6] = p.base_ang_vel
+        d.qvel[lm.body_dof] = p.dq
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_comVel(m, d)
+        mujoco.mj_subtreeVel(m, d)
+
+    def _heading_vec(self) -> np.ndarray:
+        r = self.anchors[0][1] + self.anchors[1][1]
+        return r[:2, 0]
+
+    def _track_command(self, cmd: Command, p: Proprio) -> None:
+        """Rate-limit the command; integrate the measured torso height and orientation error
+        (the orientation error as a rotation vector in the world frame, which stays
+        well-defined near pitch = pi/2 where the Euler angles do not)."""
+        c = self.cfg
+        want = self._govern(np.array([cmd.height, cmd.roll, cmd.pitch, cmd.yaw]))
+        rate = np.array([c.height_rate, c.angle_rate, c.angle_rate, c.angle_rate]) * c.dt
+        self.cmd_f += np.clip(want - self.cmd_f, -rate, rate)
+        if np.any(np.abs(want - self.cmd_f) > 1e-6):
+            return  # integrate only once the command has settled
+        h_meas = self.dm.xpos[self.lm.torso, 2]
+        self.i_h = float(np.clip(self.i_h + c.ki_height * c.dt * (self.cmd_f[0] - h_meas),
+                                 -c.i_height_max, c.i_height_max))  # fmt: skip
+        r_t = self._torso_target(np.zeros(3))
+        r_m = quat_to_mat(p.torso_quat)
+        err = mink.SO3.from_matrix(r_t @ r_m.T).log()
+        i_rot = self.i_rot + c.ki_angle * c.dt * err
+        n = float(np.linalg.norm(i_rot))
+        self.i_rot = i_rot * min(1.0, c.i_angle_max / max(n, 1e-9))
+
+    def _govern(self, want: np.ndarray) -> np.ndarray:
+        """Narrow roll and backward pitch at low heights, where the full range tips the robot
+        over (the ankle range no longer lets the COM follow); counted in `governed`."""
+        c = self.cfg
+        s = float(np.clip((want[0] - c.govern_h[0]) / (c.govern_h[1] - c.govern_h[0]), 0, 1))
+        roll_max = c.govern_roll[0] + s * (c.govern_roll[1] - c.govern_roll[0])
+        pitch_min = c.govern_pitch[0] + s * (c.govern_pitch[1] - c.govern_pitch[0])
+        out = want.copy()
+        out[1] = np.clip(want[1], -roll_max, roll_max)
+        out[2] = max(want[2], pitch_min)
+        if np.any(out != want):
+            self.governed += 1
+        return out
+
+    def _torso_target(self, correction: np.ndarray) -> np.ndarray:
+        """World rotation of the torso target: the command in the feet heading frame,
+        pre-rotated by the integrator's world-frame `correction` (rotation vector)."""
+        _, roll, pitch, yaw = self.cmd_f
+        rot = rot_z(self.yaw0) @ mat_from_xyz(roll, pitch, yaw)
+        return mink.SO3.exp(correction).as_matrix() @ rot
+
+    def _solve_ik(self, p: Proprio) -> None:
+        lm, c = self.lm, self.cfg
+        assert self.q_ref is not None
+        q = self.q_ref.copy()
+        q[lm.body_qpos[robot.UPPER]] = np.clip(p.q[robot.UPPER], *self._arm_range)
+        self.conf.update(q)
+        h = self.cmd_f[0] + self.i_h
+        rot = self._torso_target(self.i_rot)
+        self.heading_task.target = self.yaw0
+        self.pelvis_task.set_target(
+            mink.SE3.from_rotation_and_translation(
+                mink.SO3.from_matrix(rot_z(self.yaw0)), np.zeros(3)
+            )
+        )
+        self.torso_task.set_target(
+            mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(rot), np.zeros(3))
+        )
+        self.height_task.target = float(h)
+        mid = (self.anchors[0][0] + self.anchors[1][0]) / 2
+        fwd = np.array([np.cos(self.yaw0), np.sin(self.yaw0), 0.0])
+        self.com_task.set_target(mid + c.com_offset_x * fwd)
+        try:
+            v = mink.solve_ik(self.conf, self.tasks, c.dt, "daqp", damping=1e-3,
+                              limits=self.limits, constraints=self.constraints)  # fmt: skip
+        except mink.NoSolutionFound:
+            self.ik_failures += 1  # hold the reference of the last tick
+            return
+        self.conf.integrate_inplace(v, c.dt)
+        self.q_ref = self.conf.q.copy()
+
+    def _feedforward(self) -> np.ndarray:
+        """Lower-joint torques holding q_ref with the balance-feedback foot forces, [N m]."""
+        lm, m, d, c = self.lm, self.lm.model, self.dd, self.cfg
+        assert self.q_ref is not None
+        d.qpos[:] = self.q_ref
+        d.qvel[:] = 0.0
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_comVel(m, d)
+        bias = np.zeros(m.nv)
+        mujoco.mj_rne(m, d, 0, bias)
+        c_ref = d.subtree_com[0].copy()
+        c_meas, v_meas = self.dm.subtree_com[0], self.dm.subtree_linvel[0]
+        omega = np.sqrt(GRAVITY / max(c_ref[2], 0.2))
+        xi = c_meas[:2] + v_meas[:2] / omega
+        cop = c_ref[:2] + (1.0 + c.dcm_gain) * (xi - c_ref[:2])
+        forces = self._split(cop, lm.mass * GRAVITY, lm.mass * omega**2 * (c_meas[:2] - cop))
+        tau = bias.copy()
+        jacp = np.zeros((3, m.nv))
+        for side, (point, f) in enumerate(forces):
+            mujoco.mj_jac(m, d, jacp, None, point, lm.feet[side].body)
+            tau -= jacp.T @ f
+        return tau[lm.body_dof[robot.LOWER]]
+
+    def _split(
+        self, cop: np.ndarray, fz: float, fxy: np.ndarray
+    ) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Foot forces (world point, world force) realising the total force at `cop`."""
+        a, b = self.anchors[0][0][:2], self.anchors[1][0][:2]
+        ab = b - a
+        t = float(np.clip((cop - a) @ ab / (ab @ ab), 0.0, 1.0))
+        off = cop - (a + t * ab)
+        out = []
+        for side, share in ((0, 1.0 - t), (1, t)):
+            centre, rot = self.anchors[side]
+            half = self.lm.feet[side].half - self.cfg.cop_margin
+            local = np.clip(rot[:2, :2].T @ off, -half, half)
+            point = centre + np.array([*(rot[:2, :2] @ local), 0.0])
+            out.append((point, share * np.array([fxy[0], fxy[1], fz])))
+        return out

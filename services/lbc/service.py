@@ -1,0 +1,146 @@
+"""The LBC service: `cmd/body` + `state/joints` + `state/base` -> `target/lower` at 50 Hz.
+
+Rules (DESIGN §2, §4b, §5):
+- commands out of range are clamped and NaN fields replaced by neutral ones, both counted;
+- a stale or missing command -> stand: zero velocity, the torso height measured when the
+  command went stale, the torso angles of the last valid command (upright if none);
+- a state input past its deadline -> the last output is published again (held) and the
+  ticks are counted in `detail()`; nothing is published before the first state arrives;
+- `backend = "rl"` loads `checkpoint`; a refused checkpoint is logged with its reason and
+  the service runs the `model` backend instead.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from common import robot
+from common.config import ConfigError
+from common.messages import BASE, CMD_BODY, JOINTS, TARGET_LOWER, LowerTarget
+from common.service import Service, ServiceConfig, Tick
+
+from .backend import Backend, Proprio
+from .commands import NEUTRAL, Command, CommandCounters, clamp_command, from_body_command
+from .metrics import torso_height
+
+log = logging.getLogger("htd.lbc")
+
+
+@dataclass(frozen=True)
+class LBCConfig(ServiceConfig):
+    """backend: "model" (model-based WBC) or "rl" (student checkpoint directory).
+
+    cmd_deadline_s / state_deadline_s: input ages [s] past which they count as stale.
+    state_hz: rate the sim publishes state at (lockstep sync of the state inputs).
+    """
+
+    rate_hz: float = 50.0
+    backend: Literal["model", "rl"] = "model"
+    checkpoint: str = ""
+    cmd_deadline_s: float = 0.1
+    state_deadline_s: float = 0.05
+    state_hz: float = 50.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.backend not in ("model", "rl"):
+            raise ConfigError(f"backend: {self.backend!r}; valid: 'model', 'rl'")
+        if self.backend == "rl" and not self.checkpoint:
+            raise ConfigError("checkpoint: required with backend = 'rl'")
+        if self.cmd_deadline_s <= 0 or self.state_deadline_s <= 0:
+            raise ConfigError("cmd_deadline_s and state_deadline_s must be > 0")
+
+
+def make_backend(cfg: LBCConfig) -> tuple[Backend, str]:
+    """The configured backend, or the model backend and the reason the rl one was refused."""
+    from .model_based import ModelBasedLBC
+
+    if cfg.backend == "rl":
+        try:
+            from .rl import RLBackend
+
+            return RLBackend(cfg.checkpoint), ""
+        except (ValueError, OSError, ImportError) as e:
+            log.error("lbc: rl checkpoint refused, running the model backend: %s", e)
+            return ModelBasedLBC(), str(e)
+    return ModelBasedLBC(), ""
+
+
+class LBCService(Service[LBCConfig]):
+    name = "lbc"
+    config_type = LBCConfig
+
+    def setup(self) -> None:
+        c = self.cfg
+        self.cmd_in = self.input(CMD_BODY, deadline_s=c.cmd_deadline_s)
+        self.joints_in = self.input(JOINTS, deadline_s=c.state_deadline_s, sync_hz=c.state_hz)
+        self.base_in = self.input(BASE, deadline_s=c.state_deadline_s, sync_hz=c.state_hz)
+        self.backend, self.refused = make_backend(c)
+        self.counters = CommandCounters()
+        self.stale_cmd_ticks = 0
+        self.state_missing_ticks = 0
+        self.backend_errors = 0
+        self.started = False
+        self.last_valid: Command | None = None
+        self.stand: Command | None = None  # the latched stand command while cmd is stale
+        self.out = LowerTarget()
+        self.have_output = False
+
+    def step(self, tick: Tick) -> None:
+        joints, base = self.latest(self.joints_in), self.latest(self.base_in)
+        if joints.stale or base.stale or joints.msg is None or base.msg is None:
+            self.state_missing_ticks += 1
+            if self.have_output:
+                self.publish(TARGET_LOWER, self.out)  # hold the last output
+            return
+        p = Proprio.from_messages(joints.msg, base.msg)
+        cmd = self._command(p)
+        try:
+            if not self.started:
+                self.backend.reset(p)
+                self.started = True
+            q = self.backend.act(cmd, p)
+        except Exception:  # a controller must never crash the loop
+            self.backend_errors += 1
+            log.exception("lbc: backend %s failed; holding the last output", self.backend.name)
+            q = None
+        if q is not None and q.shape == (robot.N_LOWER,) and np.all(np.isfinite(q)):
+            self.out.q[:] = q
+            self.have_output = True
+        if self.have_output:
+            self.publish(TARGET_LOWER, self.out)
+
+    def _command(self, p: Proprio) -> Command:
+        got = self.latest(self.cmd_in)
+        if got.stale or got.msg is None:
+            self.stale_cmd_ticks += 1
+            if self.stand is None:
+                h = torso_height(p.base_pos, p.base_quat, float(p.q[12]))
+                last = self.last_valid or NEUTRAL
+                raw = np.array([0.0, 0.0, 0.0, h, last.roll, last.pitch, last.yaw])
+                self.stand = clamp_command(raw)  # the measured height may be out of range
+            return self.stand
+        self.stand = None
+        m = got.msg
+        cmd = clamp_command(from_body_command(m.vel, m.rpy, float(m.height)), self.counters)
+        self.last_valid = cmd
+        return cmd
+
+    def detail(self) -> str:
+        c = self.counters
+        parts = [
+            f"backend={self.backend.name}",
+            f"clamped={c.clamped} nonfinite={c.nonfinite}",
+            f"stale_cmd={self.stale_cmd_ticks} state_missing={self.state_missing_ticks}",
+        ]
+        if self.backend_errors:
+            parts.append(f"errors={self.backend_errors}")
+        if self.refused:
+            parts.append(f"rl refused: {self.refused}")
+        parts.append(self.backend.detail())
+        base = super().detail()
+        return " ".join(parts + ([base] if base else []))

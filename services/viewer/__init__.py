@@ -1,0 +1,1 @@
+"""The live viewer: bus or MCAP recording -> rerun (robot, cameras, touch, plots)."""

@@ -1,0 +1,114 @@
+"""The model backend on the free-base sim: upright, tracking, arms moving."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import pytest
+
+from common import robot
+from services.lbc.backend import Proprio
+from services.lbc.bench import ArmMotion
+from services.lbc.commands import NEUTRAL, Command
+from services.lbc.kinematics import LBCModel, build_lbc_model
+from services.lbc.metrics import step_errors
+from services.lbc.model_based import ModelBasedLBC
+from services.sim.model import ModelConfig
+from services.sim.physics import Physics, PhysicsConfig
+
+
+class Run(NamedTuple):
+    fallen: bool
+    errors: np.ndarray  # mean (E_v, E_w, E_h, E_yaw, E_pitch, E_roll) over the last 2 s
+    lbc: ModelBasedLBC
+
+
+@pytest.fixture(scope="module")
+def sim() -> Physics:
+    return Physics(PhysicsConfig(model=ModelConfig(fixed_base=False, tactile=False), task=None))
+
+
+@pytest.fixture(scope="module")
+def lm() -> LBCModel:
+    return build_lbc_model()
+
+
+def run(sim: Physics, lm: LBCModel, cmd: Command, seconds: float = 5.0, seed: int = 0) -> Run:
+    rng = np.random.default_rng(seed)
+    sim.reset(seed)
+    lbc = ModelBasedLBC(lm=lm)
+    arms = ArmMotion(rng, sim.index.body_ctrl_range[robot.UPPER], 0.25)
+    ticks = int(seconds * 50)
+    errs = []
+    for k in range(ticks):
+        q = lbc.act(cmd, Proprio.from_sim(sim.state()))
+        assert q.shape == (15,) and np.all(np.isfinite(q))
+        sim.set_targets(lower=q, upper=arms(k * 0.02))
+        for _ in range(4):
+            sim.step()
+        s = sim.state()
+        if s.fallen:
+            return Run(True, np.full(6, np.inf), lbc)
+        if k >= ticks - 100:
+            h = float(sim.data.xpos[sim.index.torso_body, 2])
+            errs.append(step_errors(cmd.as_array(), s.base_quat, s.base_lin_vel,
+                                    s.base_ang_vel, s.torso_quat, h))  # fmt: skip
+    return Run(False, np.mean(errs, axis=0), lbc)
+
+
+def test_neutral_upright_with_arms_moving(sim: Physics, lm: LBCModel) -> None:
+    r = run(sim, lm, NEUTRAL)
+    assert not r.fallen
+    e_v, e_w, e_h, e_yaw, e_pitch, e_roll = r.errors
+    assert e_h < 0.005 and e_pitch < 0.05 and e_roll < 0.05 and e_yaw < 0.05
+    assert e_v < 0.05 and e_w < 0.1  # standing still
+    assert r.lbc.ik_failures == 0
+
+
+@pytest.mark.parametrize(
+    "cmd",
+    [
+        NEUTRAL._replace(height=0.55),
+        NEUTRAL._replace(height=0.8),
+        NEUTRAL._replace(pitch=0.9),
+        NEUTRAL._replace(pitch=-0.4),
+        NEUTRAL._replace(roll=0.35),
+        NEUTRAL._replace(roll=-0.35),
+        NEUTRAL._replace(yaw=1.3),
+        NEUTRAL._replace(height=0.5, pitch=0.6, yaw=-0.8),
+    ],
+    ids=lambda c: ",".join(f"{k}={v}" for k, v in c._asdict().items() if v != NEUTRAL._asdict()[k]),
+)
+def test_torso_commands_are_tracked(sim: Physics, lm: LBCModel, cmd: Command) -> None:
+    r = run(sim, lm, cmd, seed=1)
+    assert not r.fallen
+    e_h, e_yaw, e_pitch, e_roll = r.errors[2:]
+    assert e_h < 0.01, e_h
+    assert e_pitch < 0.06 and e_roll < 0.06 and e_yaw < 0.06, r.errors
+
+
+def test_deep_squat_stays_up_leaning_forward(sim: Physics, lm: LBCModel) -> None:
+    """Below ~0.5 m the ankle range forces the torso forward to keep the COM over the feet:
+    height is tracked, pitch is traded for balance (docs/lbc.md)."""
+    r = run(sim, lm, NEUTRAL._replace(height=0.4), seed=2)
+    assert not r.fallen
+    e_h, e_yaw, e_pitch, e_roll = r.errors[2:]
+    assert e_h < 0.01 and e_pitch < 0.3 and e_roll < 0.06 and e_yaw < 0.06, r.errors
+
+
+def test_velocity_commands_are_ignored_and_counted(sim: Physics, lm: LBCModel) -> None:
+    r = run(sim, lm, NEUTRAL._replace(vx=0.4, wz=1.0), seconds=2.0)
+    assert not r.fallen
+    assert r.lbc.velocity_ignored == 100
+    assert "velocity ignored 100" in r.lbc.detail()
+
+
+def test_reset_restarts_from_the_measured_state(sim: Physics, lm: LBCModel) -> None:
+    sim.reset(0)
+    lbc = ModelBasedLBC(lm=lm)
+    p = Proprio.from_sim(sim.state())
+    lbc.reset(p)
+    q = lbc.act(NEUTRAL, p)
+    # one tick from the default pose: a small, bounded step (velocity limits + feed-forward)
+    assert np.max(np.abs(q - np.array(robot.DEFAULT_POSE[robot.LOWER]))) < 0.5

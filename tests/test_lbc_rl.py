@@ -1,0 +1,90 @@
+"""The rl backend's checkpoint contract: layout, loading, refusing a mismatching spec."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common import robot
+from services.lbc.backend import Proprio
+from services.lbc.commands import NEUTRAL
+from services.lbc.rl import (
+    OBS_BLOCKS,
+    OBS_DIM,
+    CheckpointError,
+    ObsBuilder,
+    RLBackend,
+    expected_spec,
+    load_student,
+    make_policy,
+    save_student,
+)
+
+torch = pytest.importorskip("torch")
+
+
+def proprio(seed: int = 0) -> Proprio:
+    rng = np.random.default_rng(seed)
+    q = np.array(robot.DEFAULT_POSE) + rng.normal(0, 0.05, robot.N_BODY)
+    return Proprio(q, rng.normal(0, 0.5, robot.N_BODY), np.array([0, 0, 0.78]),
+                   np.array([1.0, 0, 0, 0]), rng.normal(0, 0.1, 3), rng.normal(0, 0.1, 3),
+                   np.array([0, 0, -1.0]), np.array([1.0, 0, 0, 0]))  # fmt: skip
+
+
+def test_obs_layout_is_160_with_two_history_steps() -> None:
+    assert OBS_DIM == 160 and sum(k for _, k in OBS_BLOCKS[:6]) == 58
+    b = ObsBuilder()
+    p0, p1 = proprio(0), proprio(1)
+    o0 = b.build(NEUTRAL, p0)
+    b.push(np.full(15, 0.5))
+    o1 = b.build(NEUTRAL._replace(vx=0.3), p1)
+    assert o0.shape == o1.shape == (160,) and o1.dtype == np.float32
+    assert np.allclose(o1[0:3], p1.base_ang_vel) and np.allclose(o1[3:6], p1.gravity)
+    assert np.allclose(o1[6:13], [0.3, 0, 0, 0.72, 0, 0, 0])
+    assert np.allclose(o1[13:28], p1.q[:15] - np.array(robot.DEFAULT_POSE[:15]))
+    assert np.allclose(o1[43:58], 0.5)  # last action
+    assert np.allclose(o1[58:109], o0[np.r_[0:6, 13:58]], atol=1e-6)  # t-1 = previous proprio
+    assert np.allclose(o0[58:109], o0[109:160])  # history filled with the first frame
+
+
+def test_round_trip_and_targets(tmp_path: Path) -> None:
+    pol = make_policy([32, 32])
+    save_student(tmp_path / "ck", pol, [32, 32], extra={"source": "test"})
+    be = RLBackend(tmp_path / "ck")
+    p = proprio()
+    be.reset(p)
+    q = be.act(NEUTRAL, p)
+    assert q.shape == (15,) and np.all(np.isfinite(q))
+    with torch.no_grad():
+        a = pol(torch.from_numpy(ObsBuilder().build(NEUTRAL, p))[None])[0].numpy()
+    assert np.allclose(q, np.array(robot.DEFAULT_POSE[:15]) + 0.25 * a, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "match"),
+    [
+        ("obs_dim", 60, "obs_dim 60 != 160"),
+        ("action_scale", 0.5, "action_scale"),
+        ("joint_order", list(robot.BODY_JOINTS[1:16]), "joint_order"),
+        ("obs_layout", [["ang_vel", 3], ["contact", 2]], "obs_layout"),
+    ],
+)
+def test_mismatching_spec_is_refused(tmp_path: Path, key: str, value: object, match: str) -> None:
+    spec = expected_spec() | {key: value}
+    save_student(tmp_path / "ck", make_policy([16]), [16], spec=spec)
+    with pytest.raises(CheckpointError, match=match):
+        load_student(tmp_path / "ck")
+
+
+def test_wrong_weights_and_missing_files_are_refused(tmp_path: Path) -> None:
+    save_student(tmp_path / "ck", make_policy([16]), [16])
+    meta = json.loads((tmp_path / "ck" / "config.json").read_text())
+    meta["policy"]["hidden"] = [64]
+    (tmp_path / "ck" / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="weights do not fit"):
+        load_student(tmp_path / "ck")
+    with pytest.raises(CheckpointError, match="not an LBC checkpoint"):
+        load_student(tmp_path / "nothing")

@@ -1,0 +1,235 @@
+"""The recorder's logic without a bus: episodes to files, metadata, held messages, gap and
+bad-buffer accounting, include/exclude, and a full disk."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from common import messages as m
+from common.config import ConfigError
+from common.wire import decode_any
+from services.recorder.recorder import Recorder
+from services.recorder.service import RecorderConfig
+
+
+class Feeder:
+    """Encodes messages with per-key sequence numbers and feeds them to a recorder."""
+
+    def __init__(self, rec: Recorder) -> None:
+        self.rec = rec
+        self.seq: dict[str, int] = {}
+
+    def put(self, topic: m.Topic, msg: m.Message, seq: int | None = None, age_s: float = 0) -> None:
+        s = self.seq.get(topic.suffix, 0) if seq is None else seq
+        self.seq[topic.suffix] = s + 1
+        data = msg.encode(seq=s, sim_ns=s * 20_000_000, wall_ns=time.time_ns())
+        self.rec.feed(topic.suffix, data, time.time_ns() - int(age_s * 1e9))
+
+    def start(self, task: str = "insert_t", seed: int = 7, episode: int = 3) -> None:
+        ev = m.EpisodeEvent(event=0, task=task.encode(), seed=seed, episode=episode)
+        self.put(m.EPISODE, ev)
+
+    def stop(
+        self, success: bool = True, score: float = 0.75, reason: str = "done", episode: int = 3
+    ) -> None:
+        ev = m.EpisodeEvent(
+            event=1,
+            task=b"insert_t",
+            seed=7,
+            episode=episode,
+            success=int(success),
+            score=score,
+            reason=reason.encode(),
+        )
+        self.put(m.EPISODE, ev)
+
+
+def recorder(tmp_path: Path, **kw: object) -> tuple[Recorder, Feeder]:
+    rec = Recorder(RecorderConfig(out_dir=str(tmp_path), **kw))  # type: ignore[arg-type]
+    return rec, Feeder(rec)
+
+
+def contents(path: Path) -> tuple[list[tuple[str, m.Message]], dict[str, list[dict[str, str]]]]:
+    """(topic, decoded message) of the htd-wire channels, and metadata by name."""
+    msgs: list[tuple[str, m.Message]] = []
+    meta: dict[str, list[dict[str, str]]] = {}
+    with path.open("rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        for _, ch, msg in reader.iter_messages(log_time_order=False):
+            if ch.topic.startswith("htd/"):
+                msgs.append((ch.topic, decode_any(msg.data)))
+        if reader.get_summary() is not None:
+            for md in reader.iter_metadata():
+                meta.setdefault(md.name, []).append(md.metadata)
+    return msgs, meta
+
+
+def test_one_file_per_episode_with_its_metadata(tmp_path: Path) -> None:
+    rec, feed = recorder(tmp_path, operator="alice", profile="demo")
+    for n in (3, 4):
+        feed.start(episode=n)
+        for i in range(5):
+            feed.put(m.JOINTS, m.JointState(q=np.full(53, float(i))))
+            feed.put(m.CMD_BODY, m.BodyCommand(height=0.5 + i / 100))
+        feed.stop(success=n == 3, score=0.75, episode=n)
+    rec.close()
+    assert len(rec.files) == 2 and rec.error is None
+    assert rec.files[0].name.startswith("insert_t_7_3_") and rec.files[0].suffix == ".mcap"
+    assert rec.files[1].name.startswith("insert_t_7_4_")
+    msgs, meta = contents(rec.files[0])
+    assert [t for t, _ in msgs] == (
+        ["htd/g1/episode"] + ["htd/g1/state/joints", "htd/g1/cmd/body"] * 5 + ["htd/g1/episode"]
+    )
+    episode = meta["episode"][0]
+    assert (episode["task"], episode["seed"], episode["episode"]) == ("insert_t", "7", "3")
+    got = [episode[k] for k in ("operator", "success", "score", "reason", "complete")]
+    assert got == ["alice", "true", "0.75", "done", "true"]
+    run = meta["recorder"][0]
+    assert json.loads(run["config"])["out_dir"] == str(tmp_path)
+    assert run["code_version"] not in ("", "unknown")
+    profile = json.loads(meta["launch_profile"][0]["json"])
+    assert set(profile["services"]) == {"talker", "listener"}
+    assert profile["services"]["talker"]["config"]["rate_hz"] == 100.0
+    stats = meta["recorder_stats"][0]
+    assert stats["received"] == "12" and stats["gaps"] == "0" and stats["bad"] == "0"
+    assert json.loads(stats["htd/g1/state/joints"])["received"] == 5
+    second = contents(rec.files[1])[1]["episode"][0]
+    assert (second["episode"], second["success"]) == ("4", "false")
+
+
+def test_messages_between_episodes_are_held_for_the_next_file(tmp_path: Path) -> None:
+    rec, feed = recorder(tmp_path, hold_s=1.0)
+    feed.put(m.CMD_BODY, m.BodyCommand(height=0.1), age_s=5.0)  # too old: dropped
+    feed.put(m.CMD_BODY, m.BodyCommand(height=0.2))
+    assert rec.held == 1 and rec.session.held_dropped == 1
+    feed.start()
+    feed.stop()
+    rec.close()
+    msgs, meta = contents(rec.files[0])
+    assert [t for t, _ in msgs] == ["htd/g1/cmd/body", "htd/g1/episode", "htd/g1/episode"]
+    assert float(msgs[0][1].height) == pytest.approx(0.2)  # type: ignore[attr-defined]
+    assert meta["recorder_stats"][0]["held_dropped"] == "1"
+
+
+def test_sequence_gaps_are_counted_and_stored(tmp_path: Path) -> None:
+    rec, feed = recorder(tmp_path)
+    feed.start()
+    for seq in (0, 1, 2, 6, 7, 0, 1):  # 3 missing, then a publisher restart
+        feed.put(m.CMD_BODY, m.BodyCommand(), seq=seq)
+    feed.stop()
+    assert "gaps=3" in rec.detail()
+    rec.close()
+    _, meta = contents(rec.files[0])
+    stats = meta["recorder_stats"][0]
+    assert stats["gaps"] == "3" and stats["restarts"] == "1"
+    body = json.loads(stats["htd/g1/cmd/body"])
+    assert (body["received"], body["gaps"], body["restarts"]) == (7, 3, 1)
+
+
+def test_malformed_buffers_are_counted_not_recorded(tmp_path: Path) -> None:
+    rec, feed = recorder(tmp_path)
+    feed.start()
+    good = m.BodyCommand(height=0.4).encode()
+    image = m.Image(rgb=np.zeros((2, 2, 3), np.uint8)).encode()
+    for data in (b"", b"x" * 60, good[:-16], image, b"HTDM\x01\x00\x00\x00" + b"\x01" * 40):
+        rec.feed("cmd/body", data, time.time_ns())
+    rec.feed("cmd/body", good, time.time_ns())
+    feed.stop()
+    rec.close()
+    msgs, meta = contents(rec.files[0])
+    assert [t for t, _ in msgs].count("htd/g1/cmd/body") == 1
+    body = json.loads(meta["recorder_stats"][0]["htd/g1/cmd/body"])
+    assert body["bad"] == 5
+    assert body["bad_by_reason"] == {"size": 2, "magic": 1, "schema": 2}
+
+
+def test_include_and_exclude_key_expressions(tmp_path: Path) -> None:
+    rec, feed = recorder(
+        tmp_path, include=("episode", "camera/*", "state/**"), exclude=("camera/wrist_$*",)
+    )
+    frame = m.Image(rgb=np.zeros((4, 4, 3), np.uint8))
+    feed.start()
+    for topic in m.CAMERAS:
+        feed.put(topic, frame)
+    feed.put(m.JOINTS, m.JointState())
+    feed.put(m.CMD_BODY, m.BodyCommand())
+    feed.stop()
+    rec.close()
+    topics = {t for t, _ in contents(rec.files[0])[0]}
+    assert topics == {
+        "htd/g1/episode",
+        "htd/g1/camera/head_left",
+        "htd/g1/camera/head_right",
+        "htd/g1/state/joints",
+    }
+    with pytest.raises(ConfigError, match="include"):
+        RecorderConfig(include=("camera//x",))
+    with pytest.raises(ConfigError, match=r"\$\*"):
+        RecorderConfig(exclude=("camera/wrist_*",))
+
+
+def test_split_none_writes_one_file_with_every_episode(tmp_path: Path) -> None:
+    rec, feed = recorder(tmp_path, split="none")
+    feed.put(m.CMD_BODY, m.BodyCommand())
+    for ep in (1, 2):
+        feed.start(episode=ep)
+        feed.put(m.CMD_BODY, m.BodyCommand())
+        feed.stop()
+    rec.close()
+    assert len(rec.files) == 1 and rec.files[0].name.startswith("session_")
+    msgs, meta = contents(rec.files[0])
+    assert len(msgs) == 7
+    assert [e["complete"] for e in meta["episode"]] == ["true", "true", "false"]
+
+
+def test_stopping_mid_episode_closes_the_file_as_incomplete(tmp_path: Path) -> None:
+    rec, feed = recorder(tmp_path)
+    feed.start()
+    feed.put(m.CMD_BODY, m.BodyCommand())
+    rec.close()
+    ep = contents(rec.files[0])[1]["episode"][0]
+    assert ep["complete"] == "false" and ep["reason"] == "recorder stopped"
+
+
+@pytest.fixture
+def tiny_disk(tmp_path: Path) -> Iterator[Path]:
+    """A 1 MiB tmpfs (needs root and mount rights; skipped otherwise)."""
+    d = tmp_path / "tiny"
+    d.mkdir()
+    r = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(d)], capture_output=True
+    )
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs: {r.stderr.decode().strip()}")
+    try:
+        yield d
+    finally:
+        subprocess.run(["umount", "-l", str(d)], check=False)
+
+
+def test_a_full_disk_stops_recording_cleanly_and_keeps_the_file(tiny_disk: Path) -> None:
+    rec, feed = recorder(tiny_disk, chunk_size=64 << 10, foxglove_images=False)
+    rng = np.random.default_rng(0)
+    frame = m.Image(rgb=rng.integers(0, 256, (120, 160, 3), dtype=np.uint8))
+    feed.start()
+    for _ in range(40):  # 2.3 MB of incompressible frames into 1 MiB
+        feed.put(m.CAMERA_HEAD_LEFT, frame)
+    assert rec.error is not None and "No space left" in rec.error
+    assert rec.file is None and "ERROR" in rec.detail()
+    assert rec.session.not_written > 0
+    feed.stop()
+    feed.start(episode=4)  # a new episode tries a new file; the disk is still full
+    feed.put(m.CAMERA_HEAD_LEFT, frame)
+    rec.close()
+    msgs, _ = contents(rec.files[0])
+    assert len(msgs) >= 5
+    assert [int(msg.seq) for _, msg in msgs[1:]] == list(range(len(msgs) - 1))
+    np.testing.assert_array_equal(msgs[1][1].rgb, frame.rgb)  # type: ignore[attr-defined]
