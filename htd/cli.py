@@ -116,6 +116,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     if args.what not in BENCHES:
         raise ConfigError(f"bench: unknown benchmark {args.what!r}; valid: {', '.join(BENCHES)}")
+    if args.what == "train":
+        from training.bench import bench_main
+
+        return int(bench_main(args.json) or 0)
     mod = importlib.import_module(BENCHES[args.what])
     rest = list(args.rest)
     if args.json and "--json" not in rest:
@@ -166,12 +170,6 @@ def cmd_view(args: argparse.Namespace) -> int:
             image_hz=args.image_hz,
         )
     )
-
-
-def cmd_train(args: argparse.Namespace) -> int:
-    from training.cli import train_main
-
-    return int(train_main(args.rest))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -267,13 +265,16 @@ def build_parser() -> argparse.ArgumentParser:
     _add_bus_args(p)
     p.set_defaults(func=cmd_view)
 
-    p = sub.add_parser("train", help="train a policy (see `htd train --help`)")
-    p.add_argument("rest", nargs=argparse.REMAINDER)
-    p.set_defaults(func=cmd_train)
+    sub.add_parser("train", help="train a policy preset (see `htd train --help`)")
     return ap
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "train":  # its own parser (argparse REMAINDER drops leading --x)
+        from training.cli import train_main
+
+        return int(train_main(argv[1:]) or 0)
     args = build_parser().parse_args(argv)
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
     # headless rendering by default (before anything imports mujoco); a user's setting wins

@@ -1,0 +1,184 @@
+"""MCAP episodes -> 30 Hz frames -> chunk samples, on hand-made and synthetic recordings."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from mcap.reader import make_reader
+
+from common import messages as m
+from common.wire import decode_any
+from training import episodes as episodes_mod
+from training.dataset import ChunkDataset, StepSampler, episode_stats, split_episodes
+from training.episodes import load_episode, suffix_of, tick_times_ns
+from training.models import preset
+from training.processor import build_observation
+from training.synthetic import EpisodeWriter, write_synthetic_episode
+
+MS = 1_000_000
+CFG = preset("htd_no_touch_td", cameras=("head_left",), image_hw=(32, 32), horizon=3)
+
+
+def _write_handmade(path: Path) -> None:
+    """Streams at irregular sim stamps whose values are their own index k.
+
+    cmd/body.vel[0] = k at stamps 0, 10, 40, 45, 100, 100 (a second, later-received message
+    at the same stamp, k=5), 170, 210 ms; state/joints.q[0] = k every 20 ms; the camera's
+    pixels = k every 35 ms. The joint message stamped 60 ms is received last (log order).
+    """
+    cmd_stamps = [0, 10, 40, 45, 100, 100, 170, 210]
+    with EpisodeWriter(path) as w:
+        for k, t in enumerate(cmd_stamps):
+            w.write(m.CMD_BODY, m.BodyCommand(vel=[k, 0, 0], height=0.7), t * MS, 10**18 + t * MS)
+            w.write(m.CMD_WRIST, m.WristCommand(quat=[[1, 0, 0, 0]] * 2), t * MS)
+            w.write(m.CMD_HAND, m.HandCommand(keypoints=np.full((2, 21, 3), k)), t * MS)
+        late = None
+        for k in range(12):  # 0 .. 220 ms
+            msg = m.JointState(q=np.full(53, float(k)))
+            if k == 3:
+                late = msg
+                continue
+            w.write(m.JOINTS, msg, 20 * k * MS)
+            w.write(m.BASE, m.BaseState(gravity=[0, 0, -1.0]), 20 * k * MS)
+        assert late is not None
+        w.write(m.JOINTS, late, 60 * MS)
+        w.write(m.BASE, m.BaseState(gravity=[0, 0, -1.0]), 60 * MS)
+        for k in range(7):  # 0 .. 210 ms
+            rgb = np.full((32, 32, 3), k, np.uint8)
+            w.write(m.CAMERA_HEAD_LEFT, m.Image(rgb=rgb), 35 * k * MS)
+
+
+def test_tick_times_follow_the_lockstep_rounding() -> None:
+    # 30 Hz over 200 Hz physics: the first 5 ms step at or after k / 30 s
+    t = tick_times_ns(0, 210 * MS, 30.0) // MS
+    assert t.tolist() == [0, 35, 70, 100, 135, 170, 200]
+    assert (tick_times_ns(36 * MS, 136 * MS, 30.0) // MS).tolist() == [70, 100, 135]
+
+
+def test_resampling_takes_the_newest_message_at_or_before_each_tick(tmp_path: Path) -> None:
+    path = tmp_path / "ep.mcap"
+    _write_handmade(path)
+    ep = load_episode(path, CFG)
+    a = ep.arrays
+    # the window ends at the earliest last stamp (camera and commands: 210 / 210 ms)
+    assert (a["t_ns"] // MS).tolist() == [0, 35, 70, 100, 135, 170, 200]
+    # commands: newest stamp <= tick; at 100 ms two messages -> the later-received (k=5)
+    assert a["act_base"][:, 0].tolist() == [0, 1, 3, 5, 5, 6, 6]
+    assert a["act_hand"][:, 0].tolist() == [0, 1, 3, 5, 5, 6, 6]
+    # joints every 20 ms, the 60 ms one received out of order: floor(t / 20)
+    assert a["proprio_body"][:, 0].tolist() == [0, 1, 3, 5, 6, 8, 10]
+    # camera every 35 ms
+    assert a["head_left"][:, 0, 0, 0].tolist() == [0, 1, 2, 2, 3, 4, 5]
+    # identity rotation -> 6D = first two columns of I
+    assert a["act_wrist"][0].tolist() == [0, 0, 0, 1, 0, 0, 0, 1, 0] * 2
+    assert a["act_torso"][0].tolist() == pytest.approx([0, 0, 0, 0.7])
+
+
+def test_chunks_are_the_future_commands_and_padding_repeats_the_last(tmp_path: Path) -> None:
+    path = tmp_path / "ep.mcap"
+    _write_handmade(path)
+    ep = load_episode(path, CFG)
+    stats = episode_stats([ep])
+    ds = ChunkDataset([ep], stats, CFG)
+    assert len(ds) == len(ep) - 1 == 6
+    mean, std = stats["act_base"]["mean"][0], stats["act_base"]["std"][0]
+
+    def vx(j: int) -> list[float]:
+        return [round(v, 4) for v in (ds[j]["act_base"][:, 0] * std + mean).tolist()]
+
+    # frame vx values [0, 1, 3, 5, 5, 6, 6]; chunk of frame t = frames t+1 .. t+3
+    assert vx(0) == [1, 3, 5]
+    assert vx(3) == [5, 6, 6]
+    assert ds[3]["pad_mask"].tolist() == [False, False, False]
+    assert vx(4) == [6, 6, 6] and ds[4]["pad_mask"].tolist() == [False, False, True]
+    assert vx(5) == [6, 6, 6] and ds[5]["pad_mask"].tolist() == [False, True, True]
+    assert ds[0]["head_left"].shape == (3, 32, 32)
+
+
+def _latest_at(path: Path, t_ns: int) -> dict[str, m.Message]:
+    """The newest message of each key at or before t_ns, straight from the MCAP file."""
+    best: dict[str, tuple[int, bytes]] = {}
+    with open(path, "rb") as f:
+        for _, ch, msg in make_reader(f).iter_messages(log_time_order=True):
+            s = suffix_of(ch.topic)
+            if msg.publish_time <= t_ns and (s not in best or msg.publish_time >= best[s][0]):
+                best[s] = (msg.publish_time, msg.data)
+    return {s: decode_any(d) for s, (_, d) in best.items()}
+
+
+def test_build_observation_matches_the_dataset(tmp_path: Path) -> None:
+    """The policy's path (live messages -> build_observation) equals the training samples."""
+    cfg = preset("htd", image_hw=(32, 40), horizon=4)
+    path = write_synthetic_episode(tmp_path / "ep.mcap", seed=3, seconds=1.0, camera_hw=(48, 64))
+    ep = load_episode(path, cfg)
+    stats = episode_stats([ep])
+    ds = ChunkDataset([ep], stats, cfg)
+    for t in (0, 7, 20):
+        obs = build_observation(_latest_at(path, int(ep.arrays["t_ns"][t])), stats, cfg)
+        sample = ds[t]
+        assert set(obs) == {*cfg.cameras, "proprio_body", "proprio_hand", "hand_force", "tactile"}
+        for k, v in obs.items():
+            assert torch.equal(v, sample[k]), k
+    assert sample["future_tactile"].shape == (4, 2, 1062)
+    assert 0.0 <= float(sample["future_tactile"].min()) <= float(sample["tactile"].max()) <= 1.0
+
+
+def test_stats_normalize_the_training_frames(tmp_path: Path) -> None:
+    cfg = preset("htd", image_hw=(32, 32), horizon=4)
+    eps = [
+        load_episode(write_synthetic_episode(tmp_path / f"{i}.mcap", seed=i, seconds=1.0), cfg)
+        for i in range(2)
+    ]
+    stats = episode_stats(eps)
+    ds = ChunkDataset(eps, stats, cfg)
+    x = torch.stack([ds[j]["proprio_body"] for j in range(len(ds))])
+    varying = torch.tensor(stats["proprio_body"]["std"]) > 1e-3
+    assert x.mean(0).abs().max() < 0.2  # every frame but the last of each episode
+    assert (x.std(0)[varying] - 1).abs().max() < 0.2
+    assert set(stats) == {"proprio_body", "proprio_hand", "hand_force", *cfg.action_dims}
+
+
+def test_the_cache_decodes_each_file_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = write_synthetic_episode(tmp_path / "ep.mcap", seed=0, seconds=0.5)
+    first = load_episode(path, CFG)
+    monkeypatch.setattr(episodes_mod, "decode_episode", lambda *a, **k: pytest.fail("decoded"))
+    again = load_episode(path, CFG)
+    assert again.folder == first.folder and len(again) == len(first) == 16
+    assert again.meta["metadata"]["episode"]["task"] == "synthetic"
+    assert again.meta["reason"] == "done" and again.meta["task"] == "synthetic"
+    other = preset("htd_no_touch_td", cameras=("head_left",), image_hw=(40, 40), horizon=3)
+    monkeypatch.undo()
+    assert load_episode(path, other).folder != first.folder  # image size is in the key
+
+
+def test_a_missing_stream_is_a_clear_error(tmp_path: Path) -> None:
+    path = tmp_path / "ep.mcap"
+    with EpisodeWriter(path) as w:
+        w.write(m.JOINTS, m.JointState(), 0)
+    with pytest.raises(ValueError, match="no messages on"):
+        load_episode(path, CFG)
+
+
+def test_step_sampler_is_a_function_of_seed_and_step() -> None:
+    a = StepSampler(50, 4, seed=1)
+    resumed = StepSampler(50, 4, seed=1, start_step=7)
+    it_a, it_r = iter(a), iter(resumed)
+    first = [next(it_a) for _ in range(20)]
+    assert [next(it_r) for _ in range(13)] == first[7:]
+    r0, r1 = StepSampler(50, 4, 1, rank=0, world=2), StepSampler(50, 4, 1, rank=1, world=2)
+    b0, b1 = r0.batch(0), r1.batch(0)
+    assert not set(b0) & set(b1) and len(b0) == len(b1) == 4
+
+
+def test_split_holds_out_whole_episodes(tmp_path: Path) -> None:
+    eps = [episodes_mod.Episode(f"{i}", f"{i:064x}", tmp_path) for i in range(10)]
+    train, val = split_episodes(eps, 0.2, seed=0)
+    assert (
+        len(val) == 2
+        and len(train) == 8
+        and not {e.source for e in train} & {e.source for e in val}
+    )
+    assert split_episodes(eps[:1], 0.2, seed=0) == (eps[:1], [])

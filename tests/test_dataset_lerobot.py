@@ -1,0 +1,47 @@
+"""Export to the LeRobot v3 layout (skipped without pyarrow)."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from training.cli import train_main
+from training.episodes import load_episode
+from training.models import preset
+from training.synthetic import write_synthetic_dataset
+
+pq = pytest.importorskip("pyarrow.parquet")
+
+
+def test_export_lerobot_v3(tmp_path: Path) -> None:
+    data = tmp_path / "episodes"
+    files = write_synthetic_dataset(data, episodes=2, seconds=1.0, camera_hw=(36, 48))
+    out = tmp_path / "lerobot"
+    argv = ["export-lerobot", "--data", str(data), "--out", str(out), "--set",
+            "model.image_hw=[32,40]"]  # fmt: skip
+    assert train_main(argv) == 0
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert info["codebase_version"] == "v3.0" and info["fps"] == 30.0
+    assert info["total_episodes"] == 2 and info["total_frames"] == 62
+    assert info["features"]["observation.tactile"]["shape"] == [2124]
+    table = pq.read_table(out / "data" / "chunk-000" / "file-000.parquet").to_pydict()
+    assert len(table["index"]) == 62 and table["index"] == list(range(62))
+    ep = load_episode(files[0], preset("htd", image_hw=(32, 40)))
+    # action at frame t = the command of frame t + 1 (our chunk's first step)
+    act = np.asarray(table["action"][:31], dtype=np.float32)
+    assert np.array_equal(act[0, 18:22], ep.arrays["act_torso"][1])
+    assert np.array_equal(act[-1, 18:22], ep.arrays["act_torso"][-1])
+    png = table["observation.images.head_left"][3]["bytes"]
+    img = np.asarray(Image.open(io.BytesIO(png))).transpose(2, 0, 1)
+    assert np.array_equal(img, ep.arrays["head_left"][3])
+    episodes = pq.read_table(out / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    rows = episodes.to_pylist()
+    assert [r["dataset_from_index"] for r in rows] == [0, 31] and rows[1]["length"] == 31
+    assert pq.read_table(out / "meta" / "tasks.parquet").to_pylist() == [
+        {"task_index": 0, "task": "synthetic"}
+    ]

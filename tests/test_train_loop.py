@@ -1,0 +1,156 @@
+"""The training loop on a tiny model and a tiny synthetic dataset."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from common.config import ConfigError, from_dict
+from training.cli import parse_train_config, train_main
+from training.config import TrainConfig
+from training.dataset import ChunkDataset
+from training.episodes import Episode, load_episode
+from training.models import load_checkpoint
+from training.synthetic import tiny_model, write_synthetic_dataset
+from training.train import lr_factor, train, wanted
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    folder = tmp_path_factory.mktemp("episodes")
+    write_synthetic_dataset(folder, episodes=3, seconds=2.0, camera_hw=(36, 48))
+    return folder
+
+
+def _cfg(data: Path, out: Path, **kw: object) -> TrainConfig:
+    base = dict(
+        preset="htd",
+        model={**tiny_model(), "dropout": 0.1},
+        data=str(data),
+        out=str(out),
+        steps=8,
+        batch_size=8,
+        lr=1e-3,
+        warmup_steps=2,
+        log_every=1,
+        val_every=4,
+        ckpt_every=4,
+        keep_last=0,
+        num_workers=0,
+        progress=False,
+        tensorboard="off",
+        cpu_threads=1,  # on a shared 2-core machine, 2 threads per process run ~10x slower
+    )
+    return from_dict(TrainConfig, {**base, **kw})
+
+
+def _metrics(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_loss_decreases(data: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    train(_cfg(data, out, steps=40, val_every=20, ckpt_every=40, model=tiny_model()))
+    losses = [r["loss"] for r in _metrics(out) if "loss" in r]
+    assert len(losses) == 40
+    first, last = sum(losses[:5]) / 5, sum(losses[-5:]) / 5
+    assert last < 0.6 * first, (first, last)
+    val = [r["val_loss"] for r in _metrics(out) if "val_loss" in r]
+    assert len(val) == 2 and all(v == v for v in val)
+    rows = [r for r in _metrics(out) if "data_wait_frac" in r]
+    assert all(0 <= r["data_wait_frac"] < 1 for r in rows)
+
+
+def test_checkpoint_loads_into_the_policy_path_with_identical_outputs(
+    data: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "run"
+    train(_cfg(data, out, steps=4))
+    model, mcfg, extra = load_checkpoint(out / "latest")
+    assert extra["step"] == 4 and extra["provenance"]["step"] == 4
+    files = extra["provenance"]["files"]
+    assert len(files) == 3 and all(len(f["sha256"]) == 64 for f in files)
+    assert {f["split"] for f in files} == {"train", "val"}
+    assert extra["train"]["preset"] == "htd" and extra["spec"]["horizon"] == mcfg.horizon
+    ep = load_episode(sorted(data.glob("*.mcap"))[0], mcfg)
+    ds = ChunkDataset([ep], extra["stats"], mcfg)
+    obs = {k: v[None] for k, v in ds[5].items() if k in model.input_keys}
+    again, _, _ = load_checkpoint(out / "step_0000004")
+    a, b = model.act(obs), again.act(obs)
+    assert a.keys() == b.keys() == set(mcfg.action_dims)
+    for k in a:
+        assert torch.equal(a[k], b[k])
+    # the saved weights are exactly the loaded ones, teacher included
+    weights = load_file(out / "latest" / "model.safetensors")
+    assert any(k.startswith("teacher.") for k in weights)
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, weights[k]), k
+
+
+def test_resume_continues_identically(data: Path, tmp_path: Path) -> None:
+    """2N steps in one go == N steps, a fresh process state, then N more from the checkpoint
+    (dropout on, so the RNG state must be restored too)."""
+    full = tmp_path / "full"
+    train(_cfg(data, full, steps=8))
+    resumed = tmp_path / "resumed"
+    train(_cfg(data, resumed, steps=8, resume=str(full / "step_0000004")))
+    torch.manual_seed(12345)  # the resumed run must not depend on the RNG it started with
+    a = load_file(full / "step_0000008" / "model.safetensors")
+    b = load_file(resumed / "step_0000008" / "model.safetensors")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    la = [r["loss"] for r in _metrics(full) if "loss" in r][4:]
+    lb = [r["loss"] for r in _metrics(resumed) if "loss" in r]
+    assert la == lb
+    o_a = load_file(full / "step_0000008" / "optimizer.safetensors")
+    o_b = load_file(resumed / "step_0000008" / "optimizer.safetensors")
+    assert all(torch.equal(o_a[k], o_b[k]) for k in o_a)
+
+
+def test_resume_latest_and_keep_last(data: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    train(_cfg(data, out, steps=4, ckpt_every=2, keep_last=1, preset="act"))
+    assert sorted(p.name for p in out.glob("step_*")) == ["step_0000004"]
+    assert (out / "latest").resolve().name == "step_0000004"
+    train(_cfg(data, out, steps=6, ckpt_every=2, keep_last=2, preset="act", resume="latest"))
+    assert sorted(p.name for p in out.glob("step_*")) == ["step_0000004", "step_0000006"]
+    with pytest.raises(ValueError, match="model config differs"):
+        train(_cfg(data, out, steps=8, preset="htd", resume="latest"))
+
+
+def test_lr_schedule_warms_up_then_decays() -> None:
+    cfg = TrainConfig(steps=100, warmup_steps=10, min_lr_ratio=0.1)
+    f = [lr_factor(s, cfg) for s in range(100)]
+    assert f[0] == pytest.approx(0.1) and f[9] == pytest.approx(1.0)
+    assert all(a >= b for a, b in zip(f[9:], f[10:], strict=False)) and f[99] > 0.1
+
+
+def test_config_is_strict() -> None:
+    with pytest.raises(ConfigError, match="unknown key bogus"):
+        from_dict(TrainConfig, {"bogus": 1})
+    with pytest.raises(ConfigError, match="preset"):
+        TrainConfig(preset="nope")
+    with pytest.raises(ConfigError, match="unknown ModelConfig keys"):
+        TrainConfig(model={"horizont": 3})
+    cfg = parse_train_config(
+        ["--preset", "act", "--data", "d", "--out", "o", "--set", "model.horizon=12"]
+    )
+    assert cfg.model_config().horizon == 12 and cfg.preset == "act"
+    assert train_main(["--data", "d", "--out", "o", "--set", "lr=fast"]) == 2
+    assert train_main(["--data", "d"]) == 2
+
+
+def test_episode_filter_reads_the_recorder_metadata(tmp_path: Path) -> None:
+    def ep(**episode: str) -> Episode:
+        return Episode("f", "0" * 64, tmp_path, {"metadata": {"episode": episode}})
+
+    good, failed = ep(complete="true", success="true"), ep(complete="true", success="false")
+    broken = ep(complete="false", success="false")
+    assert [wanted(e, "complete") for e in (good, failed, broken)] == [True, True, False]
+    assert [wanted(e, "success") for e in (good, failed, broken)] == [True, False, False]
+    assert wanted(broken, "all")

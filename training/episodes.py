@@ -1,0 +1,272 @@
+"""Recorded episodes: one MCAP file per episode -> per-frame numpy arrays at the policy rate.
+
+Resampling (DESIGN §2, §6): the frame times are the policy's own lockstep ticks, i.e. the
+physics steps (200 Hz, 5 ms) at or after each nominal time k / rate, over the span where
+every needed stream has a message (and inside the episode's start/stop events when the file
+has them). For each frame time and each stream, the newest message whose sim stamp
+(MCAP publish_time) is at or before it is used; on equal stamps the later-received one.
+
+Decoding a file is done once: the arrays are cached as uncompressed .npy files in
+`cache_dir`, by default `.htd-cache/` beside the file (when that is not writable:
+$HTD_CACHE_DIR or ~/.cache/htd/episodes), keyed by the file's sha256 and the settings that
+change them (cache format, image size, cameras, rates); they are memory-mapped when read.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+import tempfile
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from fractions import Fraction
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+from mcap.reader import make_reader
+
+from common import messages as m
+from common.mcap_format import MESSAGE_ENCODING
+from common.wire import Message, decode_any, text
+from training.models.config import ModelConfig
+
+from .processor import ACTION_TOPICS, action_features, obs_features, obs_topics, resize_image
+
+log = logging.getLogger(__name__)
+
+CACHE_VERSION: Final = 1
+PHYSICS_HZ: Final = 200
+TOUCH_TOPICS: Final = (m.TACTILE_LEFT, m.TACTILE_RIGHT, m.HAND_FORCE_LEFT, m.HAND_FORCE_RIGHT)
+TIME_KEY: Final = "t_ns"
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def suffix_of(topic: str) -> str:
+    """`htd/<robot>/<suffix>` -> `<suffix>` (other topics are returned unchanged)."""
+    parts = topic.split("/", 2)
+    return parts[2] if len(parts) == 3 and parts[0] == "htd" else topic
+
+
+def tick_times_ns(
+    t_start: int, t_end: int, rate_hz: float, physics_hz: int = PHYSICS_HZ
+) -> np.ndarray:
+    """Sim times [ns] of the ticks of a `rate_hz` service in [t_start, t_end]: tick k is at the
+    first physics step at or after k / rate_hz (common.clock.Schedule's rule)."""
+    ratio = Fraction(rate_hz).limit_denominator(10_000) / physics_hz  # ticks per physics step
+    step_ns = 1_000_000_000 // physics_hz
+    first_step = -(-t_start // step_ns)
+    k0 = -(-first_step * ratio.numerator // ratio.denominator)  # first tick at or after
+    k1 = (t_end // step_ns) * ratio.numerator // ratio.denominator  # last tick at or before
+    k = np.arange(k0, k1 + 1, dtype=np.int64)
+    steps = -(-k * ratio.denominator // ratio.numerator)  # ceil(k / ratio)
+    return steps * step_ns
+
+
+def newest_at_or_before(stamps: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """Index of the newest stamp <= each time (stamps sorted ascending); -1 if none."""
+    return np.searchsorted(stamps, times, side="right") - 1
+
+
+@dataclass
+class Episode:
+    """One episode's frames at the policy rate, memory-mapped from its cache folder."""
+
+    source: str
+    sha256: str
+    folder: Path
+    meta: dict[str, Any] = field(default_factory=dict)
+    _arrays: dict[str, np.ndarray] | None = field(default=None, repr=False)
+
+    @property
+    def arrays(self) -> dict[str, np.ndarray]:
+        if self._arrays is None:
+            self._arrays = {
+                p.stem: np.load(p, mmap_mode="r") for p in sorted(self.folder.glob("*.npy"))
+            }
+        return self._arrays
+
+    def __len__(self) -> int:
+        return int(self.meta["frames"])
+
+    def __getstate__(self) -> dict[str, Any]:  # worker processes reopen the memory maps
+        return {**self.__dict__, "_arrays": None}
+
+
+# -- reading MCAP -------------------------------------------------------------------------
+
+
+def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:
+    """The file's metadata records by name (the recorder's "episode", "recorder_stats");
+    of several records with one name, the last one written."""
+    out: dict[str, dict[str, str]] = {}
+    with open(path, "rb") as f:
+        for rec in make_reader(f).iter_metadata():
+            out[rec.name] = dict(rec.metadata)
+    return out
+
+
+def _iter(path: str | os.PathLike[str], wanted: set[str]) -> Iterable[tuple[str, int, bytes]]:
+    """(suffix, publish_time, data) of the wanted keys, in file order."""
+    with open(path, "rb") as f:
+        for _, channel, msg in make_reader(f).iter_messages(log_time_order=False):
+            if channel.message_encoding != MESSAGE_ENCODING:
+                continue
+            suffix = suffix_of(channel.topic)
+            if suffix in wanted:
+                yield suffix, msg.publish_time, msg.data
+
+
+def _window(path: str | os.PathLike[str]) -> tuple[int | None, int | None, dict[str, Any]]:
+    """Start/stop sim times and info from the file's EpisodeEvent messages, if it has any."""
+    start = stop = None
+    info: dict[str, Any] = {}
+    for _, t, data in _iter(path, {m.EPISODE.suffix}):
+        ev = decode_any(data)
+        assert isinstance(ev, m.EpisodeEvent)
+        if int(ev.event) == 0 and start is None:
+            start = t
+            info.update(task=text(ev.task), seed=int(ev.seed), episode=int(ev.episode))
+        elif int(ev.event) == 1 and stop is None:
+            stop = t
+            info.update(success=bool(ev.success), score=float(ev.score), reason=text(ev.reason))
+    return start, stop, info
+
+
+def decode_episode(
+    path: str | os.PathLike[str], config: ModelConfig, rate_hz: float = 30.0
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Resample one MCAP episode to `rate_hz`: (arrays by key with a leading frame axis, info).
+
+    Two passes over the file, so that only the selected messages are held (images resized
+    as soon as they are read)."""
+    required = {t.suffix for t in (*obs_topics(config), *ACTION_TOPICS)}
+    wanted = required | {t.suffix for t in TOUCH_TOPICS}
+    stamps: dict[str, list[int]] = {}
+    for suffix, t, _ in _iter(path, wanted):
+        stamps.setdefault(suffix, []).append(t)
+    missing = sorted(required - set(stamps))
+    if missing:
+        raise ValueError(f"{path}: no messages on {missing}; an episode needs {sorted(required)}")
+    streams = sorted(s for s in stamps if s in required or set(wanted) <= set(stamps))
+    start, stop, info = _window(path)
+    t0 = max([min(stamps[s]) for s in streams] + ([start] if start is not None else []))
+    t1 = min([max(stamps[s]) for s in streams] + ([stop] if stop is not None else []))
+    times = tick_times_ns(t0, t1, rate_hz)
+    if len(times) < 2:
+        raise ValueError(f"{path}: fewer than 2 frames at {rate_hz} Hz in [{t0}, {t1}] ns")
+    # pass 1 result: per stream, which file-order ordinal each frame uses
+    chosen: dict[str, np.ndarray] = {}
+    for s in streams:
+        st = np.asarray(stamps[s], dtype=np.int64)
+        order = np.argsort(st, kind="stable")
+        chosen[s] = order[newest_at_or_before(st[order], times)]
+    needed = {s: set(chosen[s].tolist()) for s in streams}
+    msgs: dict[str, dict[int, Message]] = {s: {} for s in streams}
+    counters = dict.fromkeys(streams, -1)
+    camera_suffixes = {t.suffix for t in m.CAMERAS}
+    for suffix, _, data in _iter(path, set(streams)):  # pass 2
+        counters[suffix] += 1
+        if counters[suffix] in needed[suffix]:
+            msg = decode_any(data)
+            if suffix in camera_suffixes:  # keep only the resized frame
+                assert isinstance(msg, m.Image)
+                small = resize_image(msg.rgb, config.image_hw).transpose(1, 2, 0)
+                msg = m.Image(rgb=np.ascontiguousarray(small))
+            msgs[suffix][counters[suffix]] = msg
+    frames: dict[str, list[np.ndarray]] = {}
+    for k in range(len(times)):
+        latest = {s: msgs[s][int(chosen[s][k])] for s in streams}
+        body, wrist, hand = (latest[t.suffix] for t in ACTION_TOPICS)
+        assert isinstance(body, m.BodyCommand) and isinstance(wrist, m.WristCommand)
+        assert isinstance(hand, m.HandCommand)
+        feats = {**obs_features(latest, config), **action_features(body, wrist, hand)}
+        for key, v in feats.items():
+            frames.setdefault(key, []).append(v)
+    arrays = {k: np.stack(v) for k, v in frames.items()}
+    arrays[TIME_KEY] = times
+    info.update(frames=len(times), t_start_ns=int(times[0]), t_end_ns=int(times[-1]))
+    return arrays, info
+
+
+# -- the cache ----------------------------------------------------------------------------
+
+
+def cache_key(sha256: str, config: ModelConfig, rate_hz: float) -> str:
+    settings = {
+        "version": CACHE_VERSION,
+        "image_hw": list(config.image_hw),
+        "cameras": list(config.cameras),
+        "rate_hz": rate_hz,
+        "physics_hz": PHYSICS_HZ,
+    }
+    digest = hashlib.blake2b(json.dumps(settings, sort_keys=True).encode(), digest_size=6)
+    return f"{sha256[:16]}-{digest.hexdigest()}"
+
+
+def _write_cache(folder: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    try:
+        for k, v in arrays.items():
+            np.save(tmp / f"{k}.npy", v)
+        (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
+        os.replace(tmp, folder)
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if not (folder / "meta.json").exists():  # another process may have won the race
+            raise
+
+
+def load_episode(
+    path: str | os.PathLike[str],
+    config: ModelConfig,
+    rate_hz: float = 30.0,
+    cache_dir: str | os.PathLike[str] | None = None,
+) -> Episode:
+    """The episode of one MCAP file, decoded once and cached."""
+    path = Path(path)
+    digest = sha256_file(path)
+    root = Path(cache_dir) if cache_dir is not None else path.parent / ".htd-cache"
+    folder = root / f"{path.stem}-{cache_key(digest, config, rate_hz)}"
+    if not (folder / "meta.json").exists():
+        arrays, info = decode_episode(path, config, rate_hz)
+        meta = {
+            "source": str(path),
+            "sha256": digest,
+            "metadata": read_metadata(path),
+            **info,
+        }
+        try:
+            _write_cache(folder, arrays, meta)
+        except OSError as e:
+            home = os.environ.get("HTD_CACHE_DIR") or Path.home() / ".cache" / "htd" / "episodes"
+            fallback = Path(home) / folder.name
+            log.warning("cannot write the cache beside %s (%s); using %s", path, e, fallback)
+            folder = fallback
+            _write_cache(folder, arrays, meta)
+        log.info("decoded %s: %d frames -> %s", path.name, info["frames"], folder)
+    meta = json.loads((folder / "meta.json").read_text())
+    return Episode(str(path), digest, folder, meta)
+
+
+def find_episodes(data: str | os.PathLike[str] | Sequence[str]) -> list[Path]:
+    """The .mcap files of a folder (recursively, sorted), or the given list of files."""
+    if isinstance(data, str | os.PathLike):
+        p = Path(data)
+        files = [p] if p.is_file() else sorted(p.rglob("*.mcap"))
+    else:
+        files = [Path(f) for f in data]
+    if not files:
+        raise FileNotFoundError(f"no .mcap episodes under {data}")
+    return files
