@@ -23,6 +23,7 @@ class Rig:
 
     def __init__(self, **cfg: object) -> None:
         self.bus = MemBus()
+        cfg.setdefault("gravity_comp", False)  # compare with the bare IK solution
         self.svc = IKService(IKConfig(clock="lockstep", **cfg), self.bus)  # type: ignore[arg-type]
         self.svc.setup()
         self.cmd = self.bus.publisher(CMD_WRIST)
@@ -157,3 +158,23 @@ def test_check_wrist_command() -> None:
     assert ok.all() and sorted(events) == ["clamped", "normalized"]
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0)
     assert np.linalg.norm(p[1]) == pytest.approx(1.0)
+
+
+def test_gravity_compensation_offsets_the_published_target() -> None:
+    """With gravity_comp the target is q_ik + tau_g(q_ik) / kp: the shoulders (which carry
+    the arm's weight) get an offset, and the offset is what PD needs to hold the pose."""
+    import mujoco
+
+    from common import robot
+
+    rig = Rig(gravity_comp=True)
+    off = rig.svc.gravity_offset(rig.svc.q_out)
+    assert np.abs(off[[0, 7]]).min() > 0.005  # shoulder pitch, both arms [rad]
+    d = mujoco.MjData(rig.svc.ik.model)
+    d.qpos[rig.svc.ik.body_qpos[robot.UPPER]] = rig.svc.q_out
+    mujoco.mj_forward(rig.svc.ik.model, d)
+    tau = d.qfrc_bias[rig.svc.ik.arm_dof]
+    effort = np.asarray(robot.BODY_EFFORT_LIMIT)[robot.UPPER]
+    np.testing.assert_allclose(
+        off * np.asarray(robot.BODY_KP)[robot.UPPER], np.clip(tau, -effort, effort), atol=1e-6
+    )

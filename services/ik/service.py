@@ -15,6 +15,7 @@ import logging
 from dataclasses import dataclass, field
 
 import mink
+import mujoco
 import numpy as np
 
 from common import robot
@@ -44,6 +45,7 @@ class IKConfig(ServiceConfig):
     max_reach_m: float = 1.0
     quat_norm_tol: float = 0.05
     max_joint_speed: float = 6.0
+    gravity_comp: bool = True  # add tau_gravity / kp to the targets so PD does not sag
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -106,6 +108,10 @@ class IKService(Service[IKConfig]):
         rng = self.ik.model.jnt_range
         self._lower_lo = rng[[self.ik.model.joint(n).id for n in robot.BODY_JOINTS[:15]], 0]
         self._lower_hi = rng[[self.ik.model.joint(n).id for n in robot.BODY_JOINTS[:15]], 1]
+        self._gdata = mujoco.MjData(self.ik.model)
+        self._kp = np.asarray(robot.BODY_KP)[robot.UPPER]
+        self._effort = np.asarray(robot.BODY_EFFORT_LIMIT)[robot.UPPER]
+        self._tau = np.zeros(self.ik.model.nv)
 
     def step(self, tick: Tick) -> None:
         joints, cmd = self.latest(self.joints_in), self.latest(self.cmd_in)
@@ -166,8 +172,24 @@ class IKService(Service[IKConfig]):
         self.q[self.ik.body_qpos[robot.UPPER]] = self.q_out
         self._publish()
 
+    def gravity_offset(self, q_arm: np.ndarray) -> np.ndarray:
+        """tau_g(q) / kp for the arm joints [rad]: the PD position offset that holds the
+        arms (hands included) against gravity at `q_arm`, with the measured lower body."""
+        d = self._gdata
+        d.qpos[:] = self.q
+        d.qpos[self.ik.body_qpos[robot.UPPER]] = q_arm
+        d.qvel[:] = 0.0
+        mujoco.mj_kinematics(self.ik.model, d)
+        mujoco.mj_comPos(self.ik.model, d)
+        mujoco.mj_rne(self.ik.model, d, 0, self._tau)
+        tau = np.clip(self._tau[self.ik.arm_dof], -self._effort, self._effort)
+        return np.asarray(tau / self._kp)
+
     def _publish(self) -> None:
-        self.out.q[:] = self.q_out
+        q = self.q_out
+        if self.cfg.gravity_comp:
+            q = np.clip(q + self.gravity_offset(q), self.lo, self.hi)
+        self.out.q[:] = q
         self.publish(TARGET_UPPER, self.out)
 
     def detail(self) -> str:
