@@ -8,6 +8,7 @@ ceil(k * physics_hz / rate_hz). 50 Hz over 200 Hz: 0, 4, 8, ...; 30 Hz: 0, 7, 14
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from fractions import Fraction
 from typing import Any, NamedTuple
 
@@ -104,13 +105,18 @@ class LockstepDriver:
         self._alive = bus.watch_alive() if hasattr(bus, "watch_alive") else None
         self._seen: set[str] = set()
 
-    def wait_for_services(self, timeout_s: float = 30.0, settle_s: float = 0.3) -> set[str]:
+    def wait_for_services(
+        self,
+        timeout_s: float = 30.0,
+        settle_s: float = 0.3,
+        stop: Callable[[], bool] = lambda: False,
+    ) -> set[str]:
         """Wait until every required service shows its liveliness token; return the
         missing ones. `settle_s` then lets the services' own subscriber declarations
         reach each other (zenoh propagates them per link, the token only to us)."""
         deadline = time.monotonic() + timeout_s
         missing = set(self._schedules)
-        while missing and time.monotonic() < deadline:
+        while missing and time.monotonic() < deadline and not stop():
             missing -= self._bus.alive(timeout=0.2)
         if not missing:
             time.sleep(settle_s)

@@ -134,7 +134,7 @@ class Service(Generic[C]):
         """Free text for `htd ps` (default: the stale inputs)."""
         return ("stale: " + ",".join(self._stale_now)) if self._stale_now else ""
 
-    def counters(self) -> tuple[int, int]:
+    def bus_counters(self) -> tuple[int, int]:
         """(malformed buffers dropped, messages lost) for `htd ps`; by default summed over
         the declared inputs. A service with inputs of its own overrides this."""
         bad = sum(sum(i.sub.counters.bad.values()) for i in self.inputs)
@@ -284,7 +284,7 @@ class Service(Generic[C]):
         s.ticks[...] = self.ticks
         s.rate_hz[...] = rate
         s.overruns[...] = self.overruns
-        s.bad_msgs[...], s.lost_msgs[...] = self.counters()
+        s.bad_msgs[...], s.lost_msgs[...] = self.bus_counters()
         s.stale[...] = self.stale
         s.detail[...] = self.detail().encode()[:256]
         self._status.put(s, self._tick.sim_ns)

@@ -138,7 +138,7 @@ class RecorderService(Service[RecorderConfig]):
     def detail(self) -> str:
         return self.recorder.detail()
 
-    def counters(self) -> tuple[int, int]:
+    def bus_counters(self) -> tuple[int, int]:
         """Malformed buffers and sequence gaps over everything recorded (its one raw
         subscriber is not a declared input); `ticks` in `htd ps` = messages recorded."""
         return self.recorder.session.bad, self.recorder.session.gaps

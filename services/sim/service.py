@@ -123,7 +123,9 @@ class SimService(Service[SimConfig]):
 
     def loop(self, max_ticks: int | None) -> None:
         if self.driver is not None and self.cfg.required:
-            missing = self.driver.wait_for_services(self.cfg.start_timeout_s)
+            missing = self.driver.wait_for_services(
+                self.cfg.start_timeout_s, stop=lambda: self.stopping
+            )
             if missing:
                 log.warning(
                     "required services not up after %.0f s: %s",
