@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test test-all lint demo bench clean
+.PHONY: setup test test-all lint demo demo-bus bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -28,8 +28,19 @@ test: lint
 test-all: lint
 	$(PY) -m pytest -q
 
-# The main job, for now: a talker and a listener under the supervisor, with live rates.
+DEMO ?= demo-out
+# The main job: collect insert_t episodes through the whole simulated chain (scripted
+# operator -> teleop mapping -> LBC / IK / retarget -> MuJoCo sim, lockstep), recorded to
+# MCAP, then turn the first one into a rerun recording (open it with `rerun FILE.rrd`).
 demo: $(STAMP)
+	rm -rf $(DEMO)
+	$(VENV)/bin/htd collect --task insert_t --episodes 2 --out $(DEMO)/recordings \
+		--set sim.width=96 --set sim.height=72
+	$(VENV)/bin/htd view "$$(ls $(DEMO)/recordings/*.mcap | head -n 1)" --save $(DEMO)/episode.rrd
+	@echo "recordings: $(DEMO)/recordings  viewer file: $(DEMO)/episode.rrd"
+
+# The bus alone: a talker and a listener under the supervisor, with live rates.
+demo-bus: $(STAMP)
 	$(VENV)/bin/htd up demo --duration 14 & \
 	sleep 5; \
 	$(VENV)/bin/htd hz demo/chatter status/talker status/listener --duration 6; \

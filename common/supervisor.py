@@ -41,7 +41,7 @@ class Profile:
     name: str
     clock: Literal["realtime", "lockstep"] = "realtime"
     bus: BusConfig = field(default_factory=BusConfig)
-    start_timeout_s: float = 20.0
+    start_timeout_s: float = 120.0
     stop_timeout_s: float = 5.0
     service: tuple[ServiceSpec, ...] = ()
 

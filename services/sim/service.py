@@ -49,7 +49,7 @@ class SimConfig(ServiceConfig):
     width: int = 160
     height: int = 120
     required: dict[str, float] = field(default_factory=dict)  # lockstep: name -> rate [Hz]
-    start_timeout_s: float = 30.0  # lockstep: wait this long for the required services
+    start_timeout_s: float = 180.0  # lockstep: wait this long for the required services
     target_deadline_s: float = 0.1  # older targets count as stale (held, not extrapolated)
     episode_s: float = 60.0
     end_on: tuple[Literal["success", "fall"], ...] = ("success", "fall")
