@@ -76,16 +76,29 @@ def wanted(ep: Episode, which: str) -> bool:
     return which == "all" or (complete and (which == "complete" or success))
 
 
+def _load_all(files: list[Path], cfg: TrainConfig, rank: int) -> list[Episode]:
+    """Decode each file; one that cannot be an episode (e.g. the stub a shutdown leaves,
+    with no commands in it) is skipped with one log line, never the whole run."""
+    mcfg = cfg.model_config()
+    out = []
+    for f in files:
+        try:
+            out.append(load_episode(f, mcfg, cfg.rate_hz, cfg.cache_dir))
+        except ValueError as e:
+            if rank == 0:
+                log.warning("skipping %s: %s", f, e)
+    return out
+
+
 def load_episodes(cfg: TrainConfig, rank: int) -> list[Episode]:
     """Decode (or read from the cache) every episode; rank 0 decodes, the others wait."""
     files = find_episodes(cfg.data)
-    mcfg = cfg.model_config()
     if rank == 0:
-        episodes = [load_episode(f, mcfg, cfg.rate_hz, cfg.cache_dir) for f in files]
+        episodes = _load_all(files, cfg, rank)
     if dist.is_initialized():
         dist.barrier()
     if rank != 0:
-        episodes = [load_episode(f, mcfg, cfg.rate_hz, cfg.cache_dir) for f in files]
+        episodes = _load_all(files, cfg, rank)
     kept = [ep for ep in episodes if wanted(ep, cfg.episodes)]
     if len(kept) < len(episodes) and rank == 0:
         log.info("episodes=%s: kept %d of %d files", cfg.episodes, len(kept), len(episodes))
