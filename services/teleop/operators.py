@@ -69,148 +69,200 @@ def world_to_robot(p_w: np.ndarray, base_pos: np.ndarray, base_quat: np.ndarray)
     return r.inv().apply(np.asarray(p_w) - base_pos)
 
 
+_SHAPED = ("close", "lift", "carry", "lower", "release")
+PHASES = ("home", "reach", "descend", "close", "lift", "carry", "lower", "release", "retreat")
+
+
 @dataclass(frozen=True)
 class InsertTPlan:
-    """Phase durations [s] and geometry of the scripted insert_t operator."""
+    """Phase durations [s] and geometry of the scripted insert_t operator.
+
+    The grasp: palm down, fingers pointing forward (along whichever of the block's +-x
+    axes points away from the robot, tilted down by `tilt`), across the T's *stem*; the
+    stem's centre sits at `grip` in the hand frame H, between the curling fingertips (far
+    side) and the rotated thumb (near side). Across the stem, not the bar: for block yaws
+    in +-0.8 rad the stem lies roughly across the robot's forward direction, so the hand
+    can grasp it with the fingers forward, the only direction the G1's arm reaches this far.
+    """
 
     home: float = 1.0
-    reach: float = 2.0
-    descend: float = 1.5
-    close: float = 1.2
-    lift: float = 1.2
+    reach: float = 1.8
+    descend: float = 1.2
+    close: float = 1.0
+    lift: float = 0.8
     carry: float = 2.5
     lower: float = 2.0
-    release: float = 1.0
-    retreat: float = 1.0
-    above: float = 0.08  # pre-grasp height above the grasp [m]
-    palm_clear: float = 0.006  # palm surface above the block top at the grasp [m]
-    palm_half: tuple[float, float] = (0.0425, 0.014)  # palm centre along x, half thickness
-    block_height: float = 0.03
-    noise: float = 0.004  # operator imprecision [m], per episode
-    torso_pitch: float = 0.15  # lean forward while working [rad]
+    release: float = 0.8
+    retreat: float = 0.6
+    above: float = 0.07  # pre-grasp / over-slot height above the final pose [m]
+    lift_height: float = 0.06  # [m]
+    grip: tuple[float, float, float] = (0.125, 0.02, 0.04)  # stem centre in H [m]
+    tilt: float = 0.15  # fingers pitched down from horizontal [rad]
+    stem_centre: tuple[float, float] = (0.0, -0.035)  # in the block frame [m]
+    noise: float = 0.002  # operator imprecision [m], per episode
+    torso_pitch: float = 0.5  # lean forward while working [rad]
+    torso_height: float = 0.80  # stand tall: the arm reaches farther [m]
+    torso_yaw_place: float = 0.6  # turn towards the slot while carrying [rad]
+    close_level: float = 1.0  # how far towards the fist the hand closes, 0..1
+    correct_gain: float = 2.0  # [1/s] integral correction of the block xy over the slot
+    correct_max: float = 0.03  # [m]
+
+    @property
+    def marks(self) -> np.ndarray:
+        return np.cumsum([getattr(self, k) for k in PHASES])
+
+
+def _yaw_of(q: np.ndarray) -> float:
+    return float(Rotation.from_quat(q, scalar_first=True).as_euler("ZYX")[0])
 
 
 class ScriptedInsertT:
-    """Grasps the T block from the top with the hand on its side, carries it over the
-    slot using the measured block pose (closed loop on the privileged state), lowers it
-    in and lets go. Plans in the robot frame and emits VR-frame motion via the inverse
-    mapping."""
+    """Grasps the T block across its stem (palm down, fingers forward), lifts it, turns the
+    torso towards the slot and carries it over, lowers it in with a closed-loop xy
+    correction on the measured block pose (privileged state), and lets go. Plans in the
+    robot frame and emits VR-frame motion via the inverse mapping."""
 
     def __init__(self, mapping: MappingConfig, plan: InsertTPlan | None = None) -> None:
         self.cfg = mapping
         self.plan = plan or InsertTPlan()
         self.cal: Calibration = calibrate(SYNTHETIC_HEAD)
         self.kp = {s: named_poses(s) for s in ("left", "right")}
-        self.rng = np.random.default_rng(0)
-        self._grip: tuple[int, np.ndarray, np.ndarray] | None = None
-        self._end = sum(
-            getattr(self.plan, k)
-            for k in (
-                "home",
-                "reach",
-                "descend",
-                "close",
-                "lift",
-                "carry",
-                "lower",
-                "release",
-                "retreat",
-            )
-        )
-        self._t = 0.0
+        self.reset(0)
+        self._end = float(self.plan.marks[-1])
 
     def reset(self, seed: int) -> None:
         self.rng = np.random.default_rng(seed)
         self.offset = self.rng.normal(0.0, self.plan.noise, 3)
-        self._grip = None
+        self._grip: tuple[np.ndarray, Rotation] | None = None  # hand in the block frame
+        self._grasp: tuple[np.ndarray, Rotation] | None = None  # grasp target, at close
+        self._lift_from: tuple[np.ndarray, Rotation] | None = None
+        self._corr = np.zeros(3)
         self._t = 0.0
+        self._t_prev = 0.0
+        self.side = 0
+        self.phase = "home"
 
     def done(self) -> bool:
         return self._t >= self._end
 
     def _home(self, side: int) -> tuple[np.ndarray, np.ndarray]:
         y = 0.22 if side == 0 else -0.22
-        return np.array([0.25, y, 0.05]), _hand_quat(
+        return np.array([0.22, y, 0.10]), _hand_quat(
             np.array([1.0, 0, 0]), np.array([0, -np.sign(y), 0.0])
         )
+
+    def phase_at(self, t: float) -> str:
+        i = int(np.searchsorted(self.plan.marks, t, side="right"))
+        return PHASES[min(i, len(PHASES) - 1)]
 
     def sample(self, ctx: Context) -> OperatorSample | None:
         task, base = ctx.latest.get("sim/task"), ctx.latest.get("state/base")
         if task is None or base is None:
             return None
+        dt = max(0.0, ctx.t - self._t)
         self._t = ctx.t
         names = bytes(task.names.item()).decode().split(",")
         poses = {n: np.asarray(task.poses[i]) for i, n in enumerate(names)}
         bpos, bquat = np.asarray(base.pos), np.asarray(base.quat)
-        block_r = world_to_robot(poses["block"][:3], bpos, bquat)
-        slot_r = world_to_robot(poses["slot"][:3], bpos, bquat)
-        yaw_b = Rotation.from_quat(poses["block"][3:], scalar_first=True).as_euler("ZYX")[0]
-        yaw_s = Rotation.from_quat(poses["slot"][3:], scalar_first=True).as_euler("ZYX")[0]
-        side = 0 if block_r[1] >= 0 else 1
-        pos, quat, closed = self._active_target(ctx.t, side, block_r, slot_r, yaw_b, yaw_s)
-        return self._emit(side, pos, quat, closed)
+        r_base = Rotation.from_quat(bquat, scalar_first=True)
+        def pose(name: str) -> tuple[np.ndarray, Rotation]:
+            r = Rotation.from_quat(poses[name][3:], scalar_first=True)
+            return world_to_robot(poses[name][:3], bpos, bquat), r_base.inv() * r
 
-    def _grasp_pose(self, block_r: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+        block, slot = pose("block"), pose("slot")
+        if self.phase_at(ctx.t) in ("home", "reach"):
+            self.side = 0 if block[0][1] >= 0 else 1
+        self.phase = self.phase_at(ctx.t)
+        pos, quat, closed, yaw = self._active_target(ctx.t, dt, block, slot)
+        closed = closed * self.plan.close_level if closed > 0 else closed
+        return self._emit(self.side, pos, quat, closed, yaw)
+
+    def grasp_pose(self, block_p: np.ndarray, block_r: Rotation) -> tuple[np.ndarray, Rotation]:
+        """Hand target (robot frame) that puts the stem centre at `grip` in H."""
         p = self.plan
-        across = np.array([-np.sin(yaw), np.cos(yaw), 0.0])  # perpendicular to the bar
-        if across[1] > 0:  # fingers point away from the body midline of the active side
-            across = -across
-        fingers = across
-        quat = _hand_quat(fingers, np.array([0.0, 0.0, -1.0]))
-        top = block_r + np.array([0.0, 0.0, p.block_height / 2])
-        origin = top + np.array([0, 0, p.palm_clear + p.palm_half[1]]) - fingers * p.palm_half[0]
-        return origin + self.offset, quat
+        bx = block_r.apply([1.0, 0.0, 0.0])
+        fwd = bx if bx[0] >= 0 else -bx
+        fwd = np.array([fwd[0], fwd[1], 0.0]) / np.hypot(fwd[0], fwd[1])
+        fingers = np.cos(p.tilt) * fwd + np.array([0, 0, -np.sin(p.tilt)])
+        normal = np.array([0.0, 0.0, -1.0])
+        r_h = Rotation.from_quat(_hand_quat(fingers, normal), scalar_first=True)
+        grip = np.array(p.grip)
+        if self.side == 1:
+            grip[1] = -grip[1]  # the right hand is the mirror image
+        stem = block_p + block_r.apply([*p.stem_centre, 0.0])
+        return stem - r_h.apply(grip) + self.offset, r_h
 
     def _active_target(
-        self,
-        t: float,
-        side: int,
-        block_r: np.ndarray,
-        slot_r: np.ndarray,
-        yaw_b: float,
-        yaw_s: float,
-    ) -> tuple[np.ndarray, np.ndarray, float]:
+        self, t: float, dt: float, block: tuple[np.ndarray, Rotation],
+        slot: tuple[np.ndarray, Rotation],
+    ) -> tuple[np.ndarray, Rotation, float, float]:  # fmt: skip
         p = self.plan
-        home_p, home_q = self._home(side)
-        grasp_p, grasp_q = self._grasp_pose(block_r, yaw_b)
+        mk = p.marks
+        home_p, home_q = self._home(self.side)
+        home_r = Rotation.from_quat(home_q, scalar_first=True)
         up = np.array([0.0, 0.0, p.above])
-        marks = np.cumsum(
-            [p.home, p.reach, p.descend, p.close, p.lift, p.carry, p.lower, p.release, p.retreat]
-        )
-        if t < marks[0]:
-            return home_p, home_q, 0.0
-        if t < marks[1]:
-            s = _min_jerk((t - marks[0]) / p.reach)
-            return home_p + s * (grasp_p + up - home_p), grasp_q, 0.0
-        if t < marks[2]:
-            s = _min_jerk((t - marks[1]) / p.descend)
-            return grasp_p + (1 - s) * up, grasp_q, 0.0
-        if self._grip is None or t < marks[3]:
-            # remember the block in the hand while closing (hand target vs measured block)
-            self._grip = (side, grasp_p - block_r, grasp_q)
-            return grasp_p, grasp_q, _min_jerk((t - marks[2]) / p.close)
-        _, rel, q0 = self._grip
-        held = block_r + rel  # where the hand is, from where the block is
-        turn = Rotation.from_euler("z", yaw_s - yaw_b)
-        over_slot = slot_r + turn.apply(rel) + up
-        q_slot = (turn * Rotation.from_quat(q0, scalar_first=True)).as_quat(scalar_first=True)
-        if t < marks[4]:
-            s = _min_jerk((t - marks[3]) / p.lift)
-            return held + s * up, q0, 1.0
-        if t < marks[5]:
-            s = _min_jerk((t - marks[4]) / p.carry)
-            return held + up * (1 - s) + s * (over_slot - held), q_slot if s > 0.5 else q0, 1.0
-        if t < marks[6]:
-            s = _min_jerk((t - marks[5]) / p.lower)
-            return over_slot - s * up, q_slot, 1.0
-        if t < marks[7]:
-            return over_slot - up, q_slot, 1.0 - _min_jerk((t - marks[6]) / p.release)
-        s = _min_jerk((t - marks[7]) / p.retreat)
-        return over_slot - up + s * up, q_slot, 0.0
+        yaw_place = p.torso_yaw_place * (-1.0 if self.side == 0 else 1.0)
+        ph = self.phase_at(t)
+        if ph in ("home", "reach", "descend") or self._grasp is None:
+            g_p, g_r = self.grasp_pose(*block)
+            if ph == "home":
+                return home_p, home_r, 0.0, 0.0
+            if ph == "reach":
+                s = _min_jerk((t - mk[0]) / p.reach)
+                rot = Rotation.concatenate([home_r, g_r])
+                from scipy.spatial.transform import Slerp
 
-    def _emit(self, side: int, pos: np.ndarray, quat: np.ndarray, closed: float) -> OperatorSample:
+                r = Slerp([0.0, 1.0], rot)(s)
+                return home_p + s * (g_p + up - home_p), r, 0.0, 0.0
+            if ph == "descend":
+                s = _min_jerk((t - mk[1]) / p.descend)
+                # pre-shape: the thumb rotates under the palm (behind the stem) on the way down
+                return g_p + (1 - s) * up, g_r, -s, 0.0
+            self._grasp = (g_p, g_r)
+        g_p, g_r = self._grasp
+        if ph == "close":
+            return g_p, g_r, _min_jerk((t - mk[2]) / (0.8 * p.close)), 0.0
+        if self._grip is None:
+            # the hand target in the block frame, as the block is held now
+            b_p, b_r = block
+            self._grip = (b_r.inv().apply(g_p - b_p), b_r.inv() * g_r)
+        rel_p, rel_r = self._grip
+        lifted = g_p + np.array([0.0, 0.0, p.lift_height])
+        s_p, s_r = slot
+        over = s_p + s_r.apply(rel_p) + up
+        over_r = s_r * rel_r
+        if ph == "lift":
+            s = _min_jerk((t - mk[3]) / p.lift)
+            return g_p + s * (lifted - g_p), g_r, 1.0, 0.0
+        if ph == "carry":
+            s = _min_jerk((t - mk[4]) / p.carry)
+            from scipy.spatial.transform import Slerp
+
+            r = Slerp([0.0, 1.0], Rotation.concatenate([g_r, over_r]))(s)
+            via = lifted + s * (over - lifted)
+            via[2] = max(via[2], lifted[2] + 0.04 * np.sin(np.pi * s))
+            return via, r, 1.0, s * yaw_place
+        if ph == "lower":
+            s = _min_jerk((t - mk[5]) / p.lower)
+            err = s_p - block[0]
+            if s > 0.2:
+                self._corr[:2] += p.correct_gain * dt * err[:2]
+                n = np.linalg.norm(self._corr)
+                if n > p.correct_max:
+                    self._corr *= p.correct_max / n
+            return over - s * up + self._corr, over_r, 1.0, yaw_place
+        if ph == "release":
+            c = 1.0 - _min_jerk((t - mk[6]) / (0.7 * p.release))
+            return over - up + self._corr, over_r, c, yaw_place
+        s = _min_jerk((t - mk[7]) / p.retreat)
+        return over - up + self._corr + s * up, over_r, 0.0, yaw_place
+
+    def _emit(
+        self, side: int, pos: np.ndarray, rot: Rotation, closed: float, yaw: float
+    ) -> OperatorSample:
         wrists = []
         kps = []
+        quat = rot.as_quat(scalar_first=True)
         for s, name in enumerate(("left", "right")):
             if s == side:
                 p, q, c = pos, quat, closed
@@ -219,10 +271,15 @@ class ScriptedInsertT:
                 c = 0.0
             wrists.append(wrist_to_operator(p, q, s, self.cal, self.cfg))
             kp = self.kp[name]
-            kps.append(kp["open"] + c * (kp["fist"] - kp["open"]))
+            if c < 0:  # -1..0: the pre-shape, thumb rotated and bent, fingers open
+                kps.append(kp["open"] - c * (kp["thumb_alone"] - kp["open"]))
+            else:  # 0..1: from the pre-shape to the fist
+                start = kp["thumb_alone"] if s == side and self.phase in _SHAPED else kp["open"]
+                kps.append(start + c * (kp["fist"] - start))
         head = head_for_torso(
-            np.array([0.0, self.plan.torso_pitch, 0.0]), self.cfg.height_nominal, self.cal, self.cfg
-        )
+            np.array([0.0, self.plan.torso_pitch, yaw]), self.plan.torso_height, self.cal,
+            self.cfg,
+        )  # fmt: skip
         return OperatorSample(head, (wrists[0], wrists[1]), np.array(kps), np.zeros(3))
 
 

@@ -1,0 +1,72 @@
+"""The scripted insert_t operator: its plan is well formed and within the arm's reach."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common import messages as m
+from services.teleop.mapping import MappingConfig, calibrate, map_operator
+from services.teleop.operators import PHASES, SYNTHETIC_HEAD, Context, InsertTPlan, ScriptedInsertT
+
+
+def _ctx(t: float, block_xy=(0.45, 0.12), yaw: float = 0.3) -> Context:
+    base = m.BaseState(pos=np.array([-0.09, 0.0, 0.756]), quat=np.array([1.0, 0, 0, 0]))
+    block = [*block_xy, 0.735, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+    slot = [0.45, -0.15, 0.735, 1, 0, 0, 0]
+    task = m.TaskState(names=b"block,slot", poses=np.array([block, slot]))
+    return Context({"state/base": base, "sim/task": task}, t)
+
+
+def test_phases_monotone_and_fit_the_episode() -> None:
+    plan = InsertTPlan()
+    assert np.all(np.diff(plan.marks) > 0)
+    assert plan.marks[-1] < 16.0  # the collect profile's episode_s
+    op = ScriptedInsertT(MappingConfig(), plan)
+    op.reset(0)
+    seen = [op.phase_at(t) for t in np.arange(0, plan.marks[-1], 0.02)]
+    order = [PHASES.index(p) for p in seen]
+    assert order == sorted(order) and set(seen) == set(PHASES)
+
+
+@pytest.mark.parametrize("xy,yaw", [((0.38, 0.05), -0.8), ((0.50, 0.20), 0.8), ((0.45, 0.12), 0.0)])
+def test_targets_within_reach_and_above_the_table(xy: tuple[float, float], yaw: float) -> None:
+    cfg = MappingConfig()
+    op = ScriptedInsertT(cfg, InsertTPlan(noise=0.0))
+    op.reset(0)
+    cal = calibrate(SYNTHETIC_HEAD)
+    for t in np.arange(0.0, op.plan.marks[-1], 0.02):
+        sample = op.sample(_ctx(t, xy, yaw))
+        assert sample is not None
+        body, wrist, hand = map_operator(sample, cal, cfg)
+        p = wrist.pos[op.side]
+        # palm origin: in front of the body, not below the table top (pelvis frame)
+        assert 0.15 < p[0] < 0.55 and np.linalg.norm(p) < 0.75
+        assert p[2] + 0.756 > 0.72 + 0.01
+        assert 0.35 <= body.height <= 0.8 and abs(body.rpy[2]) <= 1.57
+
+
+def test_grasp_pose_puts_the_stem_at_the_grip_point() -> None:
+    from scipy.spatial.transform import Rotation
+
+    op = ScriptedInsertT(MappingConfig(), InsertTPlan(noise=0.0))
+    op.reset(0)
+    b_r = Rotation.from_euler("z", 0.5)
+    p, r = op.grasp_pose(np.array([0.5, 0.1, 0.06]), b_r)
+    stem = np.array([0.5, 0.1, 0.06]) + b_r.apply([0.0, -0.035, 0.0])
+    np.testing.assert_allclose(r.inv().apply(stem - p), op.plan.grip, atol=1e-9)
+    assert r.apply([0, 0, 1])[2] < -0.9  # palm down
+    assert r.apply([1, 0, 0])[0] > 0.5  # fingers forward
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason="the grasp is not yet secure: the block slips out on lift", strict=False)
+def test_one_episode_in_the_harness_succeeds() -> None:
+    from services.teleop.harness import Harness
+
+    h = Harness()
+    try:
+        r = h.run_episode(0, verbose=False)
+    finally:
+        h.close()
+    assert r.success, (r.score, r.best_score, r.reason)
