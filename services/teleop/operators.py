@@ -165,6 +165,7 @@ class ScriptedInsertT:
         poses = {n: np.asarray(task.poses[i]) for i, n in enumerate(names)}
         bpos, bquat = np.asarray(base.pos), np.asarray(base.quat)
         r_base = Rotation.from_quat(bquat, scalar_first=True)
+
         def pose(name: str) -> tuple[np.ndarray, Rotation]:
             r = Rotation.from_quat(poses[name][3:], scalar_first=True)
             return world_to_robot(poses[name][:3], bpos, bquat), r_base.inv() * r
