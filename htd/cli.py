@@ -108,6 +108,7 @@ BENCHES = {
     "lbc": "services.lbc.bench",
     "recorder": "services.recorder.bench",
     "train": "training.bench",
+    "hotswap": "services.policy.bench",
 }
 
 
@@ -168,6 +169,31 @@ def cmd_view(args: argparse.Namespace) -> int:
             port=args.port,
             duration=args.duration,
             image_hz=args.image_hz,
+        )
+    )
+
+
+def cmd_policy(args: argparse.Namespace) -> int:
+    from services.policy.cli import policy_load_main
+
+    return int(policy_load_main(_bus_cfg(args), args.path, timeout_s=args.timeout))
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from services.policy.eval import eval_main
+
+    return int(
+        eval_main(
+            task=args.task,
+            checkpoint=args.checkpoint,
+            episodes=args.episodes,
+            seeds=args.seeds,
+            as_json=args.json,
+            compare=args.compare,
+            profile=args.profile,
+            overrides=args.set or [],
+            record=args.record,
+            timeout_s=args.timeout,
         )
     )
 
@@ -266,6 +292,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_view)
 
     sub.add_parser("train", help="train a policy preset (see `htd train --help`)")
+
+    p = sub.add_parser("policy", help="talk to the running policy service")
+    psub = p.add_subparsers(dest="policy_cmd", required=True)
+    q = psub.add_parser("load", help="hot-swap to a checkpoint (exit 1 if refused)")
+    q.add_argument("path")
+    q.add_argument("--timeout", type=float, default=60.0)
+    _add_bus_args(q)
+    q.set_defaults(func=cmd_policy)
+
+    p = sub.add_parser("eval", help="evaluate checkpoints over seeded episodes (lockstep)")
+    p.add_argument("--task", default="insert_t")
+    p.add_argument("--checkpoint", default=None)
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seeds", type=int, nargs="+", default=None)
+    p.add_argument("--compare", nargs="+", metavar="CKPT", default=None)
+    p.add_argument("--profile", default="eval")
+    p.add_argument("--record", default=None, metavar="DIR")
+    p.add_argument("--timeout", type=float, default=None)
+    p.add_argument("--set", action="append", metavar="SERVICE.KEY=VALUE")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_eval)
     return ap
 
 

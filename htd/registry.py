@@ -18,6 +18,7 @@ SERVICES: dict[str, str] = {
     "ik": "services.ik.service:IKService",
     "retarget": "services.retarget.service:RetargetService",
     "recorder": "services.recorder.service:RecorderService",
+    "policy": "services.policy.service:PolicyService",
 }
 
 

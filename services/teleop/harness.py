@@ -27,7 +27,7 @@ from scipy.spatial.transform import Rotation
 from common import messages as m
 from common.bus import BusConfig
 from common.membus import MemBus
-from common.service import Tick
+from common.service import Service, Tick
 
 PHYS_PER_TICK = 4  # 200 Hz physics, 50 Hz services
 TICK_NS = 20_000_000
@@ -95,7 +95,7 @@ class Harness:
         self.lbc = lbc_s(lbc_c(**cc), self.bus)
         self.ik = ik_s(ik_c(cmd_sync_hz=50.0, joints_sync_hz=50.0, **cc), self.bus)
         self.retarget = rt_s(rt_c(cmd_sync_hz=50.0, **cc), self.bus)
-        self.services = [self.teleop, self.lbc, self.ik, self.retarget]
+        self.services: list[Service[Any]] = [self.teleop, self.lbc, self.ik, self.retarget]
         for s in self.services:
             s.setup()
         self.teleop.operator = op_cls(self.teleop.cfg.mapping, self.plan)

@@ -1,0 +1,229 @@
+"""`htd eval`: run the eval profile in lockstep over N seeded episodes and score a checkpoint.
+
+The supervisor runs in a thread of this process (as in `htd collect`); this thread watches
+the sim's episode events and the policy's status. Seeds:
+
+- Evaluation seeds start at `EVAL_SEED0` = 1_000_000; collection uses small seeds (0, 1, ...
+  by default), so the two never overlap. Seeds below EVAL_SEED0 are refused.
+- The first episode runs with the sim's configured seed. When the next seed is the
+  previous one + 1, the sim's own rule (after an episode ends it starts seed + 1) starts
+  it: no request, no race, the whole run is deterministic. Otherwise a `sim/reset`
+  ResetRequest(task, seed) is sent; the episode the sim had already started ends with
+  reason "request" and is not counted.
+- `--compare A B ...` runs the same seeds for each checkpoint, each in a fresh profile.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import sys
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from common import messages as m
+from common.bus import BusConfig, ZenohBus
+from common.config import ConfigError, from_dict, merge, parse_overrides, to_dict
+from common.supervisor import Profile, ServiceSpec, Supervisor, check_service_configs, load_profile
+from common.wire import text
+from htd.collect import _with_overrides
+
+EVAL_SEED0 = 1_000_000
+NOT_COUNTED = ("request", "shutdown")  # episodes ended by a reset request or by stopping
+
+
+def eval_seeds(episodes: int, seeds: list[int] | None = None) -> list[int]:
+    """The seeds to run: `seeds` if given, else EVAL_SEED0, EVAL_SEED0 + 1, ..."""
+    if seeds:
+        low = [s for s in seeds if s < EVAL_SEED0]
+        if low:
+            raise ConfigError(f"--seeds: {low} below {EVAL_SEED0} may be collection seeds")
+        if len(set(seeds)) != len(seeds):
+            raise ConfigError(f"--seeds: {seeds} has duplicates")
+        return list(seeds)
+    if episodes < 1:
+        raise ConfigError(f"--episodes: {episodes} must be >= 1")
+    return list(range(EVAL_SEED0, EVAL_SEED0 + episodes))
+
+
+def build_eval_profile(
+    task: str,
+    checkpoint: str,
+    first_seed: int,
+    profile: str = "eval",
+    overrides: list[str] | None = None,
+    record: str | None = None,
+) -> Profile:
+    base = load_profile(profile)
+    if record:
+        rec = ServiceSpec("recorder", "recorder", after=("sim",),
+                          config={"out_dir": str(Path(record).resolve()), "profile": base.name,
+                                  "operator": "policy"})  # fmt: skip
+        services = list(base.service)
+        # the policy starts last: after the recorder, so the first episode is recorded whole
+        services = [replace(s, after=(*s.after, "recorder")) if s.name == "policy" else s
+                    for s in services]  # fmt: skip
+        base = replace(base, service=(*services, rec))
+    names = {s.name for s in base.service}
+    defaults: dict[str, dict[str, Any]] = {
+        "sim": {"task": task, "seed": first_seed},
+        "policy": {"checkpoint": str(Path(checkpoint).resolve())},
+    }
+    over = {k: v for k, v in defaults.items() if k in names}
+    for name, cfg in parse_overrides(overrides or []).items():
+        if not isinstance(cfg, dict):
+            raise ConfigError(f"--set {name}: expected SERVICE.KEY=VALUE or bus.KEY=VALUE")
+        if name == "bus":  # the profile's bus, e.g. bus.rendezvous=tcp/127.0.0.1:7500
+            bus = from_dict(BusConfig, merge(to_dict(base.bus), cfg), prefix="bus.")
+            base = replace(base, bus=bus)
+            continue
+        over.setdefault(name, {}).update(cfg)
+    p = _with_overrides(base, over)
+    check_service_configs(p)
+    return p
+
+
+def summarize(task: str, checkpoint: str, results: list[dict[str, Any]]) -> dict[str, Any]:
+    n = len(results)
+    scores = [float(r["score"]) for r in results]
+    mean = sum(scores) / n if n else 0.0
+    var = sum((s - mean) ** 2 for s in scores) / (n - 1) if n > 1 else 0.0
+    return {
+        "task": task,
+        "checkpoint": checkpoint,
+        "episodes": n,
+        "success_rate": sum(bool(r["success"]) for r in results) / n if n else 0.0,
+        "score_mean": mean,
+        "score_sem": math.sqrt(var / n) if n > 1 else 0.0,
+        "per_episode": results,
+    }
+
+
+class _Watch:
+    """Episode events and policy status, read by the evaluating thread."""
+
+    def __init__(self, bus: Any) -> None:
+        self.events = bus.subscriber(m.EPISODE, mode="fifo")
+        self.status = bus.subscriber(m.POLICY_STATUS, mode="latest")
+        self.reset = bus.publisher(m.SIM_RESET)
+
+    def refused(self) -> str | None:
+        """The policy's reason when it runs nothing because its checkpoint was refused."""
+        s = self.status.try_recv()
+        if s is not None and text(s.state) == "refused":
+            return text(s.reason)
+        return None
+
+
+def run_episodes(
+    prof: Profile, task: str, seeds: list[int], timeout_s: float | None, stop: threading.Event
+) -> tuple[list[dict[str, Any]], str]:
+    """Run the profile until every seed has finished; returns (results, error)."""
+    sup = Supervisor(prof)
+    results: list[dict[str, Any]] = []
+    error = ""
+    with ZenohBus(prof.bus) as bus:
+        w = _Watch(bus)
+        thread = threading.Thread(target=sup.up, kwargs={"install_signals": False}, daemon=True)
+        thread.start()
+        t0 = time.monotonic()
+        i = 0
+        while i < len(seeds) and not stop.is_set():
+            if not thread.is_alive():
+                error = "the profile stopped"
+                break
+            if timeout_s is not None and time.monotonic() - t0 > timeout_s:
+                error = f"timed out after {timeout_s} s"
+                break
+            if (reason := w.refused()) is not None:
+                error = f"policy refused the checkpoint: {reason}"
+                break
+            ev = w.events.recv(timeout=0.2)
+            if ev is None or int(ev.seed) != seeds[i]:
+                continue
+            if int(ev.event) == 0 or text(ev.reason) in NOT_COUNTED:
+                continue
+            results.append(_result(ev))
+            _progress(results[-1], len(results), len(seeds))
+            i += 1
+            if i < len(seeds) and seeds[i] != seeds[i - 1] + 1:
+                w.reset.put(m.ResetRequest(task=task.encode(), seed=seeds[i]), 0)
+        sup.stop()
+        thread.join(timeout=60)
+    return results, error
+
+
+def _result(ev: m.EpisodeEvent) -> dict[str, Any]:
+    return {
+        "episode": int(ev.episode),
+        "seed": int(ev.seed),
+        "success": bool(ev.success),
+        "score": round(float(ev.score), 4),
+        "reason": text(ev.reason),
+        "sim_s": round(ev.sim_ns / 1e9, 3),
+    }
+
+
+def _progress(r: dict[str, Any], done: int, total: int) -> None:
+    print(
+        f"[{done}/{total}] seed {r['seed']}: {'success' if r['success'] else 'fail'} "
+        f"score {r['score']:.2f} ({r['reason']})",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
+def table(summaries: list[dict[str, Any]]) -> str:
+    rows = [("checkpoint", "episodes", "success", "score (mean ± sem)")]
+    for s in summaries:
+        rows.append((s["checkpoint"], str(s["episodes"]), f"{s['success_rate']:.2f}",
+                     f"{s['score_mean']:.3f} ± {s['score_sem']:.3f}"))  # fmt: skip
+    widths = [max(len(r[i]) for r in rows) for i in range(4)]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows)
+
+
+def eval_main(
+    task: str,
+    checkpoint: str | None,
+    episodes: int = 10,
+    seeds: list[int] | None = None,
+    as_json: bool = False,
+    compare: list[str] | None = None,
+    profile: str = "eval",
+    overrides: list[str] | None = None,
+    record: str | None = None,
+    timeout_s: float | None = None,
+) -> int:
+    """Evaluate `checkpoint` (or each of `compare`, and `checkpoint` first if given) on the
+    same seeds. Prints one JSON object (or a table); 0 if every episode ran."""
+    ckpts = ([checkpoint] if checkpoint else []) + list(compare or [])
+    if not ckpts:
+        raise ConfigError("--checkpoint or --compare: name at least one checkpoint")
+    run_seeds = eval_seeds(episodes, seeds)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    summaries, errors = [], []
+    for ckpt in ckpts:
+        prof = build_eval_profile(task, ckpt, run_seeds[0], profile, overrides, record)
+        print(f"evaluating {ckpt} on {task}, seeds {run_seeds}", file=sys.stderr)
+        results, error = run_episodes(prof, task, run_seeds, timeout_s, stop)
+        s = summarize(task, ckpt, results)
+        if error:
+            s["error"] = error
+            errors.append(f"{ckpt}: {error}")
+            print(f"eval: {ckpt}: {error}", file=sys.stderr)
+        summaries.append(s)
+        if stop.is_set():
+            break
+    if len(ckpts) == 1 and not compare:
+        out: dict[str, Any] = summaries[0]
+    else:
+        out = {"task": task, "seeds": run_seeds, "results": summaries}
+    print(json.dumps(out) if as_json else table(summaries))
+    complete = all(s["episodes"] == len(run_seeds) for s in summaries)
+    return 0 if complete and not errors and len(summaries) == len(ckpts) else 1

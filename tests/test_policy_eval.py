@@ -1,0 +1,85 @@
+"""`htd eval`: seeds, the eval profile, the summary and the comparison table; end to end
+(slow) on the real lockstep chain with a tiny untrained checkpoint."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from common.config import ConfigError
+from services.policy.eval import (
+    EVAL_SEED0,
+    build_eval_profile,
+    eval_main,
+    eval_seeds,
+    summarize,
+    table,
+)
+from services.policy.synthetic import random_checkpoint
+from training.models import preset
+from training.synthetic import tiny_model
+
+torch.set_num_threads(1)
+
+
+def test_eval_seeds_are_disjoint_from_collection_seeds() -> None:
+    assert eval_seeds(3) == [EVAL_SEED0, EVAL_SEED0 + 1, EVAL_SEED0 + 2] == [1_000_000, 1_000_001,
+                                                                            1_000_002]  # fmt: skip
+    assert eval_seeds(1, [1_000_007, 1_000_003]) == [1_000_007, 1_000_003]
+    with pytest.raises(ConfigError, match="collection seeds"):
+        eval_seeds(1, [0, 1])
+    with pytest.raises(ConfigError, match="duplicates"):
+        eval_seeds(1, [EVAL_SEED0, EVAL_SEED0])
+    with pytest.raises(ConfigError, match="episodes"):
+        eval_seeds(0)
+
+
+def test_the_eval_profile_puts_the_policy_in_teleops_place(tmp_path: Path) -> None:
+    p = build_eval_profile("insert_t", str(tmp_path), EVAL_SEED0 + 4,
+                           overrides=["sim.episode_s=2.0", "bus.rendezvous=tcp/127.0.0.1:7999"],
+                           record=str(tmp_path / "rec"))  # fmt: skip
+    specs = {s.name: s for s in p.service}
+    assert p.clock == "lockstep" and "teleop" not in specs
+    assert set(specs) == {"sim", "lbc", "ik", "retarget", "policy", "recorder"}
+    sim = p.resolved(specs["sim"])
+    assert sim["required"] == {"policy": 50.0, "lbc": 50.0, "ik": 50.0, "retarget": 50.0}
+    assert sim["seed"] == EVAL_SEED0 + 4 and sim["episode_s"] == 2.0
+    assert p.resolved(specs["policy"])["checkpoint"] == str(tmp_path.resolve())
+    assert "recorder" in specs["policy"].after
+    assert p.bus.rendezvous == "tcp/127.0.0.1:7999"
+    with pytest.raises(ConfigError, match="no service 'teleop'"):
+        build_eval_profile("insert_t", str(tmp_path), EVAL_SEED0, overrides=["teleop.task=x"])
+
+
+def test_summary_and_table() -> None:
+    rows = [{"seed": EVAL_SEED0 + i, "success": s, "score": x}
+            for i, (s, x) in enumerate([(True, 1.0), (False, 0.5), (False, 0.0)])]  # fmt: skip
+    s = summarize("insert_t", "ckpt", rows)
+    assert s["episodes"] == 3 and s["success_rate"] == pytest.approx(1 / 3)
+    assert s["score_mean"] == pytest.approx(0.5) and s["score_sem"] == pytest.approx(0.5 / 3**0.5)
+    assert summarize("t", "c", [])["success_rate"] == 0.0
+    text = table([s, {**s, "checkpoint": "other"}])
+    assert text.splitlines()[0].startswith("checkpoint") and "0.500 ± 0.289" in text
+
+
+@pytest.mark.slow
+def test_eval_end_to_end_with_compare_and_reset_requests(
+    tmp_path: Path, rendezvous: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = preset("htd", **tiny_model())
+    a = random_checkpoint(tmp_path / "a", cfg, seed=0)
+    b = random_checkpoint(tmp_path / "b", cfg, seed=1)
+    seeds = [EVAL_SEED0 + 5, EVAL_SEED0 + 2]  # not consecutive: the second one is requested
+    over = ["sim.episode_s=0.3", f"bus.rendezvous={rendezvous}"]
+    rc = eval_main("insert_t", None, seeds=seeds, as_json=True, compare=[str(a), str(b)],
+                   overrides=over, timeout_s=240)  # fmt: skip
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rc == 0, out
+    assert out["seeds"] == seeds and len(out["results"]) == 2
+    for r in out["results"]:
+        assert [e["seed"] for e in r["per_episode"]] == seeds
+        assert all(e["reason"] in ("timeout", "fallen", "done") for e in r["per_episode"])
+        assert 0.0 <= r["success_rate"] <= 1.0 and "error" not in r
