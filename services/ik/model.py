@@ -20,7 +20,7 @@ import mujoco
 import numpy as np
 
 from common import robot
-from services.sim.model import ModelConfig, build_spec
+from services.sim.model import ModelConfig, build_spec, strip_fingers
 
 #: The controlled frame of each arm: the hand's palm frame H (see docs/sim.md).
 WRIST_BODY = {side: f"{side}_hand_palm_link" for side in robot.SIDES}
@@ -52,26 +52,13 @@ def _collision_geoms(model: mujoco.MjModel, bodies: list[str]) -> tuple[int, ...
     )
 
 
-def _strip_fingers(spec: mujoco.MjSpec) -> None:
-    for eq in list(spec.equalities):
-        spec.delete(eq)
-    for sensor in list(spec.sensors):
-        spec.delete(sensor)
-    for act in list(spec.actuators):
-        if "_hand_" in act.name:
-            spec.delete(act)
-    for joint in list(spec.joints):
-        if "_hand_" in joint.name:
-            spec.delete(joint)
-
-
 def build_ik_model(cfg: ModelConfig | None = None) -> IKModel:
     """Compile the IK model (about 1 s, visual meshes are cached per process)."""
     cfg = cfg or ModelConfig(fixed_base=True, tactile=False)
     if not cfg.fixed_base:
         raise ValueError("build_ik_model needs ModelConfig(fixed_base=True)")
     spec = build_spec(cfg)
-    _strip_fingers(spec)
+    strip_fingers(spec)
     spec.body("pelvis").pos = (0.0, 0.0, 0.0)
     model = spec.compile()
     joints = [model.joint(n).id for n in robot.BODY_JOINTS]

@@ -13,7 +13,7 @@ import mujoco
 import numpy as np
 
 from common import robot
-from services.sim.model import ModelConfig, build_spec
+from services.sim.model import ModelConfig, build_spec, strip_fingers
 
 FEET = ("left_ankle_roll_link", "right_ankle_roll_link")
 
@@ -34,19 +34,6 @@ class LBCModel(NamedTuple):
     pelvis: int
     torso: int
     mass: float  # total [kg]
-
-
-def _strip_fingers(spec: mujoco.MjSpec) -> None:
-    for eq in list(spec.equalities):
-        spec.delete(eq)
-    for sensor in list(spec.sensors):
-        spec.delete(sensor)
-    for act in list(spec.actuators):
-        if "_hand_" in act.name:
-            spec.delete(act)
-    for joint in list(spec.joints):
-        if "_hand_" in joint.name:
-            spec.delete(joint)
 
 
 def _foot(model: mujoco.MjModel, name: str) -> Foot:
@@ -73,7 +60,7 @@ def build_lbc_model(margin: tuple[float, ...] = LOWER_MARGIN) -> LBCModel:
     """Compile the LBC model (about 1 s; visual meshes are cached per process). The 15
     lower joints' ranges are shrunk by `margin` [rad] on each side."""
     spec = build_spec(ModelConfig(fixed_base=False, tactile=False))
-    _strip_fingers(spec)
+    strip_fingers(spec)
     model = spec.compile()
     ids = [model.joint(n).id for n in robot.BODY_JOINTS]
     lower = ids[robot.LOWER]

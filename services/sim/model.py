@@ -166,3 +166,19 @@ def build_model(
     cfg = cfg or ModelConfig()
     model = build_spec(cfg, task).compile()
     return model, make_index(model, tactile=cfg.tactile)
+
+
+def strip_fingers(spec: mujoco.MjSpec) -> None:
+    """Make the hands rigid and open: delete the finger joints, their actuators, the
+    coupling equalities and the sensors. For the controllers' own kinematic models (IK,
+    LBC), where the fingers do not move the frames they control."""
+    for eq in list(spec.equalities):
+        spec.delete(eq)
+    for sensor in list(spec.sensors):
+        spec.delete(sensor)
+    for act in list(spec.actuators):
+        if "_hand_" in act.name:
+            spec.delete(act)
+    for joint in list(spec.joints):
+        if "_hand_" in joint.name:
+            spec.delete(joint)

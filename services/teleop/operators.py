@@ -96,14 +96,17 @@ class InsertTPlan:
     retreat: float = 0.6
     above: float = 0.07  # pre-grasp / over-slot height above the final pose [m]
     lift_height: float = 0.06  # [m]
-    grip: tuple[float, float, float] = (0.125, 0.02, 0.04)  # stem centre in H [m]
+    grip: tuple[float, float, float] = (0.123, 0.03, 0.048)  # stem centre in H [m]
     tilt: float = 0.15  # fingers pitched down from horizontal [rad]
     stem_centre: tuple[float, float] = (0.0, -0.035)  # in the block frame [m]
     noise: float = 0.002  # operator imprecision [m], per episode
     torso_pitch: float = 0.5  # lean forward while working [rad]
     torso_height: float = 0.80  # stand tall: the arm reaches farther [m]
     torso_yaw_place: float = 0.6  # turn towards the slot while carrying [rad]
+    hand: int = -1  # 0 left, 1 right, -1 the hand on the block's side
     close_level: float = 1.0  # how far towards the fist the hand closes, 0..1
+    preshape: float = 0.0  # >0: descend with the hand this far towards the fist (fingers
+    # hooked down beside the stem) instead of the thumb-only pre-shape
     correct_gain: float = 2.0  # [1/s] integral correction of the block xy over the slot
     correct_max: float = 0.03  # [m]
 
@@ -172,7 +175,8 @@ class ScriptedInsertT:
 
         block, slot = pose("block"), pose("slot")
         if self.phase_at(ctx.t) in ("home", "reach"):
-            self.side = 0 if block[0][1] >= 0 else 1
+            h = self.plan.hand
+            self.side = h if h >= 0 else (0 if block[0][1] >= 0 else 1)
         self.phase = self.phase_at(ctx.t)
         pos, quat, closed, yaw = self._active_target(ctx.t, dt, block, slot)
         closed = closed * self.plan.close_level if closed > 0 else closed
@@ -272,7 +276,12 @@ class ScriptedInsertT:
                 c = 0.0
             wrists.append(wrist_to_operator(p, q, s, self.cal, self.cfg))
             kp = self.kp[name]
-            if c < 0:  # -1..0: the pre-shape, thumb rotated and bent, fingers open
+            a = self.plan.preshape
+            if a > 0 and s == side and (c < 0 or self.phase in _SHAPED):
+                # hooked pre-shape: -1..0 from open to `a` of the fist, 0..1 on to the fist
+                f = -c * a if c < 0 else a + c * (1 - a)
+                kps.append(kp["open"] + f * (kp["fist"] - kp["open"]))
+            elif c < 0:  # -1..0: the pre-shape, thumb rotated and bent, fingers open
                 kps.append(kp["open"] - c * (kp["thumb_alone"] - kp["open"]))
             else:  # 0..1: from the pre-shape to the fist
                 start = kp["thumb_alone"] if s == side and self.phase in _SHAPED else kp["open"]
