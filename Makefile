@@ -32,7 +32,8 @@ DEMO ?= demo-out
 # The main job: collect insert_t episodes through the whole simulated chain (scripted
 # operator -> teleop mapping -> LBC / IK / retarget -> MuJoCo sim, lockstep), recorded to
 # MCAP, turn the first one into a rerun recording (open it with `rerun FILE.rrd`), and
-# train a few steps of HTD on them (a smoke run, not a useful policy).
+# train a few steps of HTD on them and run that checkpoint closed loop for one evaluation
+# episode (a smoke run of the whole loop, not a useful policy).
 demo: $(STAMP)
 	rm -rf $(DEMO)
 	$(VENV)/bin/htd collect --task insert_t --episodes 2 --out $(DEMO)/recordings \
@@ -40,6 +41,7 @@ demo: $(STAMP)
 	$(VENV)/bin/htd view "$$(ls $(DEMO)/recordings/*.mcap | head -n 1)" --save $(DEMO)/episode.rrd
 	$(VENV)/bin/htd train --preset htd --data $(DEMO)/recordings --out $(DEMO)/htd --steps 20 \
 		--batch-size 4 --set model.horizon=16 --set val_every=10 --set ckpt_every=10
+	$(VENV)/bin/htd eval --task insert_t --checkpoint $(DEMO)/htd/latest --episodes 1 --json
 	@echo "recordings: $(DEMO)/recordings  viewer file: $(DEMO)/episode.rrd  checkpoint: $(DEMO)/htd/latest"
 
 # The bus alone: a talker and a listener under the supervisor, with live rates.
