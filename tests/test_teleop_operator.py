@@ -10,10 +10,10 @@ from services.teleop.mapping import MappingConfig, calibrate, map_operator
 from services.teleop.operators import PHASES, SYNTHETIC_HEAD, Context, InsertTPlan, ScriptedInsertT
 
 
-def _ctx(t: float, block_xy=(0.45, 0.12), yaw: float = 0.3) -> Context:
+def _ctx(t: float, block_xy=(0.36, 0.09), yaw: float = 0.3) -> Context:
     base = m.BaseState(pos=np.array([-0.09, 0.0, 0.756]), quat=np.array([1.0, 0, 0, 0]))
     block = [*block_xy, 0.735, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
-    slot = [0.45, -0.15, 0.735, 1, 0, 0, 0]
+    slot = [0.38, -0.10, 0.735, 1, 0, 0, 0]
     task = m.TaskState(names=b"block,slot", poses=np.array([block, slot]))
     return Context({"state/base": base, "sim/task": task}, t)
 
@@ -29,7 +29,7 @@ def test_phases_monotone_and_fit_the_episode() -> None:
     assert order == sorted(order) and set(seen) == set(PHASES)
 
 
-@pytest.mark.parametrize("xy,yaw", [((0.38, 0.05), -0.8), ((0.50, 0.20), 0.8), ((0.45, 0.12), 0.0)])
+@pytest.mark.parametrize("xy,yaw", [((0.30, 0.03), -0.4), ((0.42, 0.15), 0.4), ((0.36, 0.09), 0.0)])
 def test_targets_within_reach_and_above_the_table(xy: tuple[float, float], yaw: float) -> None:
     cfg = MappingConfig()
     op = ScriptedInsertT(cfg, InsertTPlan(noise=0.0))
@@ -53,14 +53,31 @@ def test_grasp_pose_puts_the_stem_at_the_grip_point() -> None:
     op.reset(0)
     b_r = Rotation.from_euler("z", 0.5)
     p, r = op.grasp_pose(np.array([0.5, 0.1, 0.06]), b_r)
-    stem = np.array([0.5, 0.1, 0.06]) + b_r.apply([0.0, -0.035, 0.0])
+    stem = np.array([0.5, 0.1, 0.06]) + b_r.apply([*op.plan.stem_centre, 0.0])
     np.testing.assert_allclose(r.inv().apply(stem - p), op.plan.grip, atol=1e-9)
     assert r.apply([0, 0, 1])[2] < -0.9  # palm down
     assert r.apply([1, 0, 0])[0] > 0.5  # fingers forward
+    # the fingers are turned by yaw_offset from the block's x, towards the midline
+    fingers = r.apply([1, 0, 0])
+    yaw = np.arctan2(fingers[1], fingers[0])
+    np.testing.assert_allclose(yaw, 0.5 - op.plan.yaw_offset, atol=1e-9)
+
+
+def test_grip_pose_curls_only_index_and_thumb() -> None:
+    from services.retarget.keypoints import TIP_INDEX
+
+    op = ScriptedInsertT(MappingConfig())
+    for side in ("left", "right"):
+        kp = op.kp[side]
+        for f in ("ring", "little", "middle"):
+            i = TIP_INDEX[f]
+            np.testing.assert_allclose(kp["grip"][i], kp["open"][i], atol=1e-12)
+        i = TIP_INDEX["index"]
+        assert np.linalg.norm(kp["grip"][i] - kp["open"][i]) > 0.05
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="the grasp is not yet secure: the block slips out on lift", strict=False)
+@pytest.mark.xfail(reason="the pinched block pivots and often lands on the slot wall", strict=False)
 def test_one_episode_in_the_harness_succeeds() -> None:
     from services.teleop.harness import Harness
 

@@ -15,7 +15,7 @@ from typing import Any, Protocol
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from services.retarget.keypoints import named_poses
+from services.retarget.keypoints import HandPose, keypoints, named_poses
 
 from .mapping import (
     Calibration,
@@ -69,6 +69,15 @@ def world_to_robot(p_w: np.ndarray, base_pos: np.ndarray, base_quat: np.ndarray)
     return r.inv().apply(np.asarray(p_w) - base_pos)
 
 
+#: The closing shape: the index curled, the thumb in its fist position, the other fingers
+#: left open. The stem (7 cm) is shorter than the hand is wide, so any other curled finger
+#: lands on the bar; a thumb-index pinch is what fits.
+_OPEN = (0.05, 0.05, 0.02)
+_GRIP_POSE = HandPose(
+    {"index": (1.45, 1.6, 0.9), "middle": _OPEN, "ring": _OPEN, "little": _OPEN},
+    (0.075, 0.012, 0.055),
+    1.0,
+)  # fmt: skip
 _SHAPED = ("close", "lift", "carry", "lower", "release")
 PHASES = ("home", "reach", "descend", "close", "lift", "carry", "lower", "release", "retreat")
 
@@ -78,11 +87,18 @@ class InsertTPlan:
     """Phase durations [s] and geometry of the scripted insert_t operator.
 
     The grasp: palm down, fingers pointing forward (along whichever of the block's +-x
-    axes points away from the robot, tilted down by `tilt`), across the T's *stem*; the
-    stem's centre sits at `grip` in the hand frame H, between the curling fingertips (far
-    side) and the rotated thumb (near side). Across the stem, not the bar: for block yaws
-    in +-0.8 rad the stem lies roughly across the robot's forward direction, so the hand
-    can grasp it with the fingers forward, the only direction the G1's arm reaches this far.
+    axes points away from the robot, turned `yaw_offset` towards the midline so that the
+    thumb-index line lies along the block's x, tilted down by `tilt`), across the T's
+    *stem* next to the bar (`stem_centre`, near the block's centre of mass); that point
+    sits at `grip` in the hand frame H. The hand descends pre-shaped (`preshape` of the way
+    to the `grip` keypoint pose: index hooked down beyond the stem's far face, thumb under
+    the palm behind its near face) and closes into a thumb-index pinch. `grip` is lower
+    than the geometry says (z) because the palm lags its command on the way down and rises
+    while the fingers close. Across the stem, not the bar: for block yaws in +-0.4 rad the
+    stem lies roughly across the robot's forward direction, so the hand can grasp it with
+    the fingers forward, the only direction the G1's arm reaches this far. The pinched
+    block pivots about the pinch line on lift and carry (up to ~1 rad of tilt), so placing
+    servoes the measured block pose (privileged state) over the slot: xy, yaw and height.
     """
 
     home: float = 1.0
@@ -91,24 +107,30 @@ class InsertTPlan:
     close: float = 1.0
     lift: float = 0.8
     carry: float = 2.5
-    lower: float = 2.0
+    lower: float = 4.0
     release: float = 0.8
     retreat: float = 0.6
-    above: float = 0.07  # pre-grasp / over-slot height above the final pose [m]
-    lift_height: float = 0.06  # [m]
-    grip: tuple[float, float, float] = (0.123, 0.03, 0.048)  # stem centre in H [m]
+    above: float = 0.13  # pre-grasp / over-slot height above the final pose [m]
+    lift_height: float = 0.09  # [m]
+    grip: tuple[float, float, float] = (0.134, 0.04, 0.027)  # stem centre in H [m]
     tilt: float = 0.15  # fingers pitched down from horizontal [rad]
-    stem_centre: tuple[float, float] = (0.0, -0.035)  # in the block frame [m]
+    stem_centre: tuple[float, float] = (0.0, -0.016)  # in the block frame [m]
+    yaw_offset: float = 0.5  # fingers turned this far from the block's x (towards the
+    # midline) [rad]
     noise: float = 0.002  # operator imprecision [m], per episode
     torso_pitch: float = 0.5  # lean forward while working [rad]
     torso_height: float = 0.80  # stand tall: the arm reaches farther [m]
-    torso_yaw_place: float = 0.6  # turn towards the slot while carrying [rad]
-    hand: int = -1  # 0 left, 1 right, -1 the hand on the block's side
+    torso_yaw_place: float = 0.8  # turn towards the slot while carrying [rad]
     close_level: float = 1.0  # how far towards the fist the hand closes, 0..1
-    preshape: float = 0.0  # >0: descend with the hand this far towards the fist (fingers
-    # hooked down beside the stem) instead of the thumb-only pre-shape
-    correct_gain: float = 2.0  # [1/s] integral correction of the block xy over the slot
-    correct_max: float = 0.03  # [m]
+    close_pose: str = "grip"  # the keypoint pose closed towards with `preshape`
+    preshape: float = 0.45  # >0: descend with the hand this far towards `close_pose`
+    # (index hooked down beside the stem); 0: the thumb-only pre-shape, then the fist
+    correct_gain: float = 3.0  # [1/s] integral correction of the block xy over the slot
+    correct_max: float = 0.08  # [m]
+    correct_yaw_max: float = 0.4  # [rad]
+    hover: float = 0.55  # fraction of `lower` spent hovering over the slot before going in
+    clear_z: float = 0.03  # block height over the slot while hovering [m]
+    press: float = 0.004  # aim this far below the inserted height at the end [m]
 
     @property
     def marks(self) -> np.ndarray:
@@ -130,6 +152,8 @@ class ScriptedInsertT:
         self.plan = plan or InsertTPlan()
         self.cal: Calibration = calibrate(SYNTHETIC_HEAD)
         self.kp = {s: named_poses(s) for s in ("left", "right")}
+        for s in ("left", "right"):
+            self.kp[s]["grip"] = keypoints(_GRIP_POSE, s)
         self.reset(0)
         self._end = float(self.plan.marks[-1])
 
@@ -140,6 +164,7 @@ class ScriptedInsertT:
         self._grasp: tuple[np.ndarray, Rotation] | None = None  # grasp target, at close
         self._lift_from: tuple[np.ndarray, Rotation] | None = None
         self._corr = np.zeros(3)
+        self._corr_yaw = 0.0
         self._t = 0.0
         self._t_prev = 0.0
         self.side = 0
@@ -175,8 +200,7 @@ class ScriptedInsertT:
 
         block, slot = pose("block"), pose("slot")
         if self.phase_at(ctx.t) in ("home", "reach"):
-            h = self.plan.hand
-            self.side = h if h >= 0 else (0 if block[0][1] >= 0 else 1)
+            self.side = 0 if block[0][1] >= 0 else 1
         self.phase = self.phase_at(ctx.t)
         pos, quat, closed, yaw = self._active_target(ctx.t, dt, block, slot)
         closed = closed * self.plan.close_level if closed > 0 else closed
@@ -188,14 +212,16 @@ class ScriptedInsertT:
         bx = block_r.apply([1.0, 0.0, 0.0])
         fwd = bx if bx[0] >= 0 else -bx
         fwd = np.array([fwd[0], fwd[1], 0.0]) / np.hypot(fwd[0], fwd[1])
+        # turn the fingers towards the midline so the thumb-index line lies along the block's x
+        fwd = Rotation.from_euler("z", p.yaw_offset * (-1 if self.side == 0 else 1)).apply(fwd)
         fingers = np.cos(p.tilt) * fwd + np.array([0, 0, -np.sin(p.tilt)])
         normal = np.array([0.0, 0.0, -1.0])
         r_h = Rotation.from_quat(_hand_quat(fingers, normal), scalar_first=True)
         grip = np.array(p.grip)
         if self.side == 1:
             grip[1] = -grip[1]  # the right hand is the mirror image
-        stem = block_p + block_r.apply([*p.stem_centre, 0.0])
-        return stem - r_h.apply(grip) + self.offset, r_h
+        target = block_p + block_r.apply([*p.stem_centre, 0.0])
+        return target - r_h.apply(grip) + self.offset, r_h
 
     def _active_target(
         self, t: float, dt: float, block: tuple[np.ndarray, Rotation],
@@ -247,20 +273,39 @@ class ScriptedInsertT:
             via = lifted + s * (over - lifted)
             via[2] = max(via[2], lifted[2] + 0.04 * np.sin(np.pi * s))
             return via, r, 1.0, s * yaw_place
-        if ph == "lower":
-            s = _min_jerk((t - mk[5]) / p.lower)
-            err = s_p - block[0]
-            if s > 0.2:
-                self._corr[:2] += p.correct_gain * dt * err[:2]
-                n = np.linalg.norm(self._corr)
+        if ph in ("lower", "release", "retreat"):
+            # servo the measured block pose (privileged state) onto the slot: hover with its
+            # bottom `clear_z` above the slot, then lower it in; xy, yaw and height errors are
+            # integrated into the target (the block pivots in the pinch, so `rel` drifts)
+            s = (t - mk[5]) / p.lower
+            if self._corr[2] == 0.0:
+                self._corr[2] = p.above  # start from the carry's end pose
+            if ph == "lower":
+                z_goal = p.clear_z * (1.0 - _min_jerk((s - p.hover) / (1.0 - p.hover)))
+                err = s_p - block[0]
+                err[2] += z_goal - p.press
+                k = p.correct_gain * dt
+                self._corr[:2] += k * err[:2]
+                n = np.linalg.norm(self._corr[:2])
                 if n > p.correct_max:
-                    self._corr *= p.correct_max / n
-            return over - s * up + self._corr, over_r, 1.0, yaw_place
-        if ph == "release":
-            c = 1.0 - _min_jerk((t - mk[6]) / (0.7 * p.release))
-            return over - up + self._corr, over_r, c, yaw_place
-        s = _min_jerk((t - mk[7]) / p.retreat)
-        return over - up + self._corr + s * up, over_r, 0.0, yaw_place
+                    self._corr[:2] *= p.correct_max / n
+                self._corr[2] = float(np.clip(self._corr[2] + k * err[2], -0.05, 0.15))
+                dyaw = (_yaw_of(s_r.as_quat(scalar_first=True))
+                        - _yaw_of(block[1].as_quat(scalar_first=True)))  # fmt: skip
+                dyaw = (dyaw + np.pi) % (2 * np.pi) - np.pi
+                self._corr_yaw = float(np.clip(self._corr_yaw + k * dyaw,
+                                               -p.correct_yaw_max, p.correct_yaw_max))  # fmt: skip
+            rz = Rotation.from_euler("z", self._corr_yaw)
+            pos = s_p + rz.apply(over - up - s_p) + self._corr
+            rot = rz * over_r
+            if ph == "lower":
+                return pos, rot, 1.0, yaw_place
+            if ph == "release":
+                c = 1.0 - _min_jerk((t - mk[6]) / (0.7 * p.release))
+                return pos, rot, c, yaw_place
+            s = _min_jerk((t - mk[7]) / p.retreat)
+            return pos + s * up, rot, 0.0, yaw_place
+        raise AssertionError(ph)
 
     def _emit(
         self, side: int, pos: np.ndarray, rot: Rotation, closed: float, yaw: float
@@ -278,9 +323,9 @@ class ScriptedInsertT:
             kp = self.kp[name]
             a = self.plan.preshape
             if a > 0 and s == side and (c < 0 or self.phase in _SHAPED):
-                # hooked pre-shape: -1..0 from open to `a` of the fist, 0..1 on to the fist
+                # hooked pre-shape: -1..0 from open to `a` of close_pose, 0..1 on to it
                 f = -c * a if c < 0 else a + c * (1 - a)
-                kps.append(kp["open"] + f * (kp["fist"] - kp["open"]))
+                kps.append(kp["open"] + f * (kp[self.plan.close_pose] - kp["open"]))
             elif c < 0:  # -1..0: the pre-shape, thumb rotated and bent, fingers open
                 kps.append(kp["open"] - c * (kp["thumb_alone"] - kp["open"]))
             else:  # 0..1: from the pre-shape to the fist

@@ -23,7 +23,7 @@ from .base import Task
 class InsertTConfig:
     """Scene geometry and randomization ranges of insert_t."""
 
-    table_centre: tuple[float, float] = (0.50, 0.0)  # x, y in front of the robot
+    table_centre: tuple[float, float] = (0.47, 0.0)  # x, y in front of the robot
     table_half: tuple[float, float] = (0.25, 0.45)
     table_height: float = 0.72
     bar: tuple[float, float] = (0.10, 0.03)  # length (x), width (y)
@@ -33,8 +33,8 @@ class InsertTConfig:
     clearance: float = 0.0035
     slot_depth: float = 0.02
     wall: float = 0.02
-    slot_xy: tuple[float, float] = (0.40, -0.12)
-    block_x: tuple[float, float] = (0.34, 0.44)  # spawn region
+    slot_xy: tuple[float, float] = (0.38, -0.10)
+    block_x: tuple[float, float] = (0.30, 0.42)  # spawn region
     block_y: tuple[float, float] = (0.03, 0.15)
     block_yaw: tuple[float, float] = (-0.4, 0.4)
     # success tolerances
