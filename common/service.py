@@ -27,7 +27,17 @@ from typing import Any, ClassVar, Generic, Literal, NamedTuple, TypeVar
 from .bus import BusConfig, Publisher, Subscriber
 from .clock import RateClock, Schedule
 from .config import ConfigError
-from .messages import CLOCK, Ack, Clock, ServiceStatus, Topic, ack_topic, status_topic
+from .messages import (
+    CLOCK,
+    EPISODE,
+    Ack,
+    Clock,
+    EpisodeEvent,
+    ServiceStatus,
+    Topic,
+    ack_topic,
+    status_topic,
+)
 from .wire import Message
 
 log = logging.getLogger("htd.service")
@@ -130,6 +140,11 @@ class Service(Generic[C]):
     def teardown(self) -> None:
         """Release what setup built."""
 
+    def episode_started(self, event: EpisodeEvent) -> None:
+        """Called before the first tick of each episode (the sim's start event). A service
+        that keeps state across ticks (filters, integrators, warm starts) overrides it;
+        the base then subscribes to `episode` and calls it."""
+
     def detail(self) -> str:
         """Free text for `htd ps` (default: the stale inputs)."""
         return ("stale: " + ",".join(self._stale_now)) if self._stale_now else ""
@@ -183,6 +198,10 @@ class Service(Generic[C]):
         self._rate_window: tuple[float, int] = (time.perf_counter(), 0)
         lockstep = self.cfg.clock == "lockstep"
         # every subscriber exists before the token: whoever sees the token can rely on them
+        if type(self).episode_started is not Service.episode_started:
+            self._episodes: Subscriber[EpisodeEvent] = self.bus.subscriber(
+                EPISODE, mode="fifo", depth=256
+            )
         if self.ticks_on_clock:
             self._clock_in: Subscriber[Clock] = self.bus.subscriber(
                 CLOCK, mode="fifo" if lockstep else "latest", depth=4096
@@ -252,6 +271,10 @@ class Service(Generic[C]):
         lockstep (ages in sim time) and the tick period in realtime (ages in wall time).
         Public so that tests can drive a service tick by tick, without a clock."""
         self._tick = tick
+        episodes = getattr(self, "_episodes", None)
+        while episodes is not None and (ev := episodes.try_recv()) is not None:
+            if int(ev.event) == 0:
+                self.episode_started(ev)
         for inp in self.inputs:
             inp.poll()
         self._stale_now = []

@@ -10,7 +10,7 @@ import pytest
 from common.bus import BusConfig
 from common.clock import RateClock, Schedule
 from common.membus import MemBus
-from common.messages import CMD_BODY, TARGET_LOWER, BodyCommand, LowerTarget
+from common.messages import CMD_BODY, TARGET_LOWER, BodyCommand, EpisodeEvent, LowerTarget
 from common.service import Service, ServiceConfig, Tick
 
 
@@ -109,3 +109,31 @@ def test_rate_clock_ticks_on_time() -> None:
     clock = RateClock(200.0)
     late = [clock.wait() for _ in range(40)]
     assert np.median(late) < 0.002  # generous: the machine is shared
+
+
+class Counting(Service[ServiceConfig]):
+    name = "counting"
+
+    def setup(self) -> None:
+        self.starts: list[int] = []
+
+    def episode_started(self, event: EpisodeEvent) -> None:
+        self.starts.append(int(event.seed))
+
+
+def test_episode_started_hook_sees_start_events_only() -> None:
+    import threading
+
+    from common.messages import EPISODE
+
+    bus = MemBus()
+    svc = Counting(ServiceConfig(rate_hz=200.0, bus=BusConfig(rendezvous="")), bus)  # type: ignore[arg-type]
+    t = threading.Thread(target=svc.run, kwargs={"max_ticks": 40, "install_signals": False})
+    pub = bus.publisher(EPISODE)
+    t.start()
+    time.sleep(0.05)
+    pub.put(EpisodeEvent(event=0, seed=5), sim_ns=0)
+    pub.put(EpisodeEvent(event=1, seed=5), sim_ns=0)
+    pub.put(EpisodeEvent(event=0, seed=6), sim_ns=0)
+    t.join(timeout=10)
+    assert svc.starts == [5, 6]

@@ -20,7 +20,7 @@ import numpy as np
 
 from common import robot
 from common.config import ConfigError
-from common.messages import CMD_WRIST, JOINTS, TARGET_UPPER, UpperTarget, WristCommand
+from common.messages import CMD_WRIST, JOINTS, TARGET_UPPER, EpisodeEvent, UpperTarget, WristCommand
 from common.service import Service, ServiceConfig, Tick
 
 from .model import build_ik_model
@@ -112,6 +112,11 @@ class IKService(Service[IKConfig]):
         self._kp = np.asarray(robot.BODY_KP)[robot.UPPER]
         self._effort = np.asarray(robot.BODY_EFFORT_LIMIT)[robot.UPPER]
         self._tau = np.zeros(self.ik.model.nv)
+
+    def episode_started(self, event: EpisodeEvent) -> None:
+        """Start again from the measured arms and wait for a new wrist command."""
+        self.seeded = False
+        self.target_pos = None
 
     def step(self, tick: Tick) -> None:
         joints, cmd = self.latest(self.joints_in), self.latest(self.cmd_in)

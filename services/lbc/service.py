@@ -20,7 +20,7 @@ import numpy as np
 
 from common import robot
 from common.config import ConfigError
-from common.messages import BASE, CMD_BODY, JOINTS, TARGET_LOWER, LowerTarget
+from common.messages import BASE, CMD_BODY, JOINTS, TARGET_LOWER, EpisodeEvent, LowerTarget
 from common.service import Service, ServiceConfig, Tick
 
 from .backend import Backend, Proprio
@@ -89,6 +89,12 @@ class LBCService(Service[LBCConfig]):
         self.stand: Command | None = None  # the latched stand command while cmd is stale
         self.out = LowerTarget()
         self.have_output = False
+
+    def episode_started(self, event: EpisodeEvent) -> None:
+        """A new episode teleports the robot: restart the backend from the next state."""
+        self.started = False
+        self.last_valid = None
+        self.stand = None
 
     def step(self, tick: Tick) -> None:
         joints, base = self.latest(self.joints_in), self.latest(self.base_in)

@@ -16,7 +16,14 @@ import numpy as np
 
 from common import robot
 from common.config import ConfigError
-from common.messages import CMD_HAND, N_KEYPOINTS, TARGET_HAND, HandCommand, HandTarget
+from common.messages import (
+    CMD_HAND,
+    N_KEYPOINTS,
+    TARGET_HAND,
+    EpisodeEvent,
+    HandCommand,
+    HandTarget,
+)
 from common.service import Service, ServiceConfig, Tick
 
 from .dexpilot import DexPilotParams, HandRetargeter, low_pass
@@ -78,6 +85,12 @@ class RetargetService(Service[RetargetConfig]):
         self.rejected = 0
         self.last_reason = ""
         self.out = HandTarget()
+
+    def episode_started(self, event: EpisodeEvent) -> None:
+        """Open hands and no warm start: the last episode's grasp must not carry over."""
+        for hand in self.hands:
+            hand.reset()
+        self.y = np.tile(self.range[:, 0], (2, 1))
 
     def step(self, tick: Tick) -> None:
         cmd = self.latest(self.cmd_in)
