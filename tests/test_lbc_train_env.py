@@ -1,0 +1,184 @@
+"""The LBC training env: observation contract (services/lbc/rl.py, DESIGN §4b), the fallen
+rule, randomization, commands and arm motion (training/lbc/env.py and friends)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common import messages as m
+from common import robot
+from services.lbc import rl
+from services.lbc.backend import Proprio
+from services.lbc.commands import HIGH, LOW, Command
+from training.lbc import spatial
+from training.lbc.arm_motion import ArmConfig, ArmMotion, load_arm_clips
+from training.lbc.commands import CommandCurriculum, CurriculumConfig
+from training.lbc.env import EnvConfig, LBCEnv, build_training_model
+from training.lbc.randomization import RandomizationConfig
+
+NO_RAND = RandomizationConfig(enabled=False)
+
+
+@pytest.fixture(scope="module")
+def model():  # type: ignore[no-untyped-def]
+    return build_training_model("rigid")
+
+
+def proprio(env: LBCEnv, i: int) -> Proprio:
+    q, v = env.qpos[i], env.qvel[i]
+    rot = spatial.quat_to_mat(q[None, 3:7])[0]
+    return Proprio(q=q[env.body_qpos], dq=v[env.body_dof], base_pos=q[0:3], base_quat=q[3:7],
+                   base_lin_vel=v[0:3], base_ang_vel=v[3:6], gravity=rot.T @ [0.0, 0.0, -1.0],
+                   torso_quat=env.xquat[i, 1])  # fmt: skip
+
+
+def test_observation_groups_follow_the_contracts(model) -> None:  # type: ignore[no-untyped-def]
+    env = LBCEnv(EnvConfig(num_envs=3, randomization=NO_RAND), model)
+    obs = env.reset()
+    assert {k: v.shape for k, v in obs.items()} == {
+        "policy": (3, 60),
+        "critic": (3, 60),
+        "privileged": (3, 11),
+        "student": (3, rl.OBS_DIM),
+    }
+    assert all(v.dtype == np.float32 for v in obs.values())
+    spec = rl.expected_spec()
+    assert spec["obs_dim"] == 160 and spec["action_dim"] == 15
+    p = obs["policy"]
+    np.testing.assert_allclose(p[:, 6:13], env.cmd, atol=1e-6)  # command block, Command order
+    np.testing.assert_allclose(p[:, 3:6], [[0, 0, -1]] * 3, atol=0.05)  # upright at reset
+    np.testing.assert_allclose(p[:, 43:58], 0.0)  # no action yet
+    assert set(np.unique(p[:, 58:60])) <= {0.0, 1.0}
+    np.testing.assert_array_equal(obs["student"][:, :58], p[:, :58])  # 58 = 60 - contact bits
+    np.testing.assert_array_equal(obs["critic"], p)  # no noise configured
+    q_lower = env.qpos[:, env.lower_qpos] - np.array(robot.DEFAULT_POSE[robot.LOWER])
+    np.testing.assert_allclose(p[:, 13:28], q_lower, atol=1e-6)
+
+
+def test_student_obs_equals_the_deployed_obs_builder(model) -> None:  # type: ignore[no-untyped-def]
+    env = LBCEnv(EnvConfig(num_envs=2, randomization=NO_RAND), model)
+    obs = env.reset()
+    ob = rl.ObsBuilder()
+    ob.reset(proprio(env, 0))
+    rng = np.random.default_rng(1)
+    for _ in range(6):
+        want = ob.build(Command(*env.cmd[0]), proprio(env, 0))
+        np.testing.assert_allclose(obs["student"][0], want, atol=1e-5)
+        a = rng.normal(scale=0.3, size=(2, 15))
+        ob.push(a[0])
+        obs, _, done, _ = env.step(a)
+        assert not done[0]
+
+
+def test_fallen_rule_terminates_with_the_penalty(model) -> None:  # type: ignore[no-untyped-def]
+    env = LBCEnv(EnvConfig(num_envs=2, randomization=NO_RAND), model)
+    env.reset()
+    d = env.datas[0]
+    d.qpos[3:7] = [np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0]  # lying on its side
+    d.qpos[2] = 0.5
+    _, reward, done, info = env.step(np.zeros((2, 15)))
+    assert done.tolist() == [True, False]
+    assert info["fallen"][0] and not info["time_outs"][0]
+    assert info["terms"]["termination"][0] == pytest.approx(-200 * 0.02)
+    assert info["terms"]["termination"][1] == 0.0
+    assert reward[0] < reward[1]
+    assert env.pop_finished()[0][2] is False  # not a time-out
+    assert env.qpos[0, 2] > 0.6  # reset upright
+
+
+def test_time_out_is_not_termination(model) -> None:  # type: ignore[no-untyped-def]
+    env = LBCEnv(EnvConfig(num_envs=1, episode_s=0.06, randomization=NO_RAND), model)
+    env.reset()
+    for _ in range(3):  # max_episode_length = 3 control steps
+        _, _, done, info = env.step(np.zeros((1, 15)))
+    assert done[0] and info["time_outs"][0]
+    assert info["terms"]["termination"][0] == 0.0
+
+
+def test_randomization_per_robot_on_one_model(model) -> None:  # type: ignore[no-untyped-def]
+    env = LBCEnv(EnvConfig(num_envs=4), model)
+    r, c = env.randomizer, RandomizationConfig()
+    assert np.all((r.friction >= c.friction[0]) & (r.friction <= c.friction[1]))
+    assert np.all(np.abs(r.mass_delta) <= 5.0) and len(set(r.mass_delta.tolist())) == 4
+    nominal = r.nominal["mass"]
+    r.apply(2)
+    assert model.body_mass[env.pelvis] == pytest.approx(nominal + r.mass_delta[2])
+    assert model.geom_friction[0, 0] == pytest.approx(r.friction[2])
+    np.testing.assert_allclose(model.actuator_gainprm[env.lower_act, 0], r.kp[2])
+    obs, *_ = env.step(np.zeros((4, 15)))
+    assert not np.array_equal(obs["policy"], obs["critic"])  # observation noise
+    noise = obs["policy"][:, 13:28] - obs["critic"][:, 13:28]
+    assert np.all(np.abs(noise) <= 0.01 + 1e-6)
+
+
+def test_commands_and_height_curriculum() -> None:
+    cur = CommandCurriculum(CurriculumConfig())
+    rng = np.random.default_rng(0)
+    cmd = cur.sample(rng, 2000)
+    assert cmd[:, 3].min() >= 0.5 and cmd[:, 3].max() <= HIGH.height
+    assert np.all(cmd >= np.array(LOW)) and np.all(cmd <= np.array(HIGH))
+    assert 0.1 < np.mean(np.all(cmd[:, :3] == 0, axis=1)) < 0.3  # standing share
+    assert not cur.update(height_tracking=0.3, survival=0.9)
+    levels = 0
+    while cur.update(height_tracking=0.9, survival=0.9):
+        levels += 1
+    assert cur.height_low == pytest.approx(LOW.height) and levels == 3
+    small = CommandCurriculum(CurriculumConfig(range_start=0.5))
+    assert np.abs(small.sample(rng, 500)[:, 5]).max() <= 0.5 * HIGH.pitch
+
+
+def test_arm_motion_is_smooth_and_within_limits(model) -> None:  # type: ignore[no-untyped-def]
+    env = LBCEnv(EnvConfig(num_envs=1, randomization=NO_RAND), model)
+    limits = model.actuator_ctrlrange[env.upper_act]
+    arms = ArmMotion(ArmConfig(fraction=1.0), 5, limits, np.random.default_rng(0))
+    traj = np.stack([arms.step() for _ in range(300)])  # 6 s
+    assert np.all(traj >= limits[:, 0] - 1e-9) and np.all(traj <= limits[:, 1] + 1e-9)
+    assert np.max(np.abs(np.diff(traj, axis=0))) < 0.2  # no jumps between 20 ms ticks
+    assert np.ptp(traj, axis=0).min() > 0.05  # every joint moves
+
+
+def test_arm_replay_from_mcap(tmp_path: Path, model) -> None:  # type: ignore[no-untyped-def]
+    from training.synthetic import EpisodeWriter
+
+    q = np.zeros((50, robot.N_JOINTS))
+    q[:, robot.UPPER] = np.linspace(0, 0.5, 50)[:, None]
+    with EpisodeWriter(tmp_path / "ep.mcap") as w:
+        for k in range(50):
+            msg = m.JointState(q=q[k], dq=np.zeros(robot.N_JOINTS), tau=np.zeros(robot.N_JOINTS))
+            w.write(m.JOINTS, msg, sim_ns=k * 20_000_000)
+    (clip,) = load_arm_clips(tmp_path)
+    assert clip.shape == (50, 14)
+    np.testing.assert_allclose(clip[:, 0], np.linspace(0, 0.5, 50))
+    env = LBCEnv(EnvConfig(num_envs=2, randomization=NO_RAND,
+                           arms=ArmConfig(mcap=str(tmp_path), replay_prob=1.0)), model)  # fmt: skip
+    assert np.all(env.arms.clip == 0)
+    frame = env.arms.frame.copy()
+    out = env.arms.step()
+    np.testing.assert_allclose(out[:, 0], clip[frame % 50, 0])
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ValueError, match="hands"):
+        EnvConfig(hands="soft")
+    with pytest.raises(ValueError, match="height_start"):
+        CurriculumConfig(height_start=0.2)
+    with pytest.raises(ValueError, match="friction"):
+        RandomizationConfig(friction=(1.0, 0.5))
+    assert replace(EnvConfig(), num_envs=2).num_envs == 2
+
+
+def test_undesired_contacts_count_the_floor_not_self_contacts(model) -> None:  # type: ignore[no-untyped-def]
+    env = LBCEnv(EnvConfig(num_envs=1, randomization=NO_RAND), model)
+    env.reset()
+    d = env.datas[0]
+    d.qpos[3:7] = [np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0]  # on its side, on the floor
+    d.qpos[2] = 0.15
+    _, _, _, info = env.step(np.zeros((1, 15)))
+    assert info["terms"]["undesired_contacts"][0] < 0
+    standing = LBCEnv(EnvConfig(num_envs=1, randomization=NO_RAND), model)
+    _, _, _, info = standing.step(np.zeros((1, 15)))
+    assert info["terms"]["undesired_contacts"][0] == 0.0

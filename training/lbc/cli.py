@@ -1,0 +1,106 @@
+"""`python -m training.lbc.cli train --stage teacher|student --iterations N --envs E --out DIR`
+
+    python -m training.lbc.cli train --stage teacher --iterations 500 --envs 24 --out runs/t
+    python -m training.lbc.cli train --stage teacher --iterations 500 --out runs/t --resume runs/t
+    python -m training.lbc.cli train --stage student --teacher runs/t --iterations 50 --out runs/s
+
+`--set section.key=value` overrides any config field (sections: env, rewards,
+randomization, curriculum, arms, ppo, dagger; e.g. `--set rewards.sigma_h=0.05`,
+`--set randomization.enabled=false`); an unknown key is an error naming the valid ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import logging
+from typing import Any
+
+from .dagger import DaggerConfig
+from .env import EnvConfig
+from .train import RunConfig, train_student, train_teacher
+
+_ENV_SECTIONS = ("rewards", "randomization", "curriculum", "arms")
+
+
+def _parse_value(text: str) -> Any:
+    low = text.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def _override(obj: Any, key: str, value: Any, where: str) -> Any:
+    names = {f.name: f for f in dataclasses.fields(obj)}
+    if key not in names:
+        raise SystemExit(f"--set {where}.{key}: unknown key; valid: {', '.join(names)}")
+    current = getattr(obj, key)
+    if isinstance(current, tuple) and isinstance(value, list | tuple):
+        value = tuple(value)
+    elif isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    elif current is not None and not isinstance(value, type(current)) and key != "weights":
+        raise SystemExit(f"--set {where}.{key}={value!r}: expected {type(current).__name__}")
+    if key == "weights" or isinstance(current, dict):
+        value = {**current, **value}
+    return dataclasses.replace(obj, **{key: value})
+
+
+def build_config(a: argparse.Namespace) -> RunConfig:
+    from .ppo import PPOConfig
+
+    env = EnvConfig(num_envs=a.envs, seed=a.seed, hands=a.hands)
+    ppo, dagger = PPOConfig(), DaggerConfig()
+    for item in a.set or []:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise SystemExit(f"--set {item!r}: expected section.key=value")
+        path, text = item.split("=", 1)
+        section, key = path.split(".", 1)
+        value = _parse_value(text)
+        if section == "env":
+            env = _override(env, key, value, "env")
+        elif section in _ENV_SECTIONS:
+            sub = _override(getattr(env, section), key, value, section)
+            env = dataclasses.replace(env, **{section: sub})
+        elif section == "ppo":
+            ppo = _override(ppo, key, value, "ppo")
+        elif section == "dagger":
+            dagger = _override(dagger, key, value, "dagger")
+        else:
+            valid = ", ".join(("env", *_ENV_SECTIONS, "ppo", "dagger"))
+            raise SystemExit(f"--set {item!r}: unknown section {section!r}; valid: {valid}")
+    return RunConfig(out=a.out, iterations=a.iterations, resume=a.resume or "",
+                     teacher=a.teacher or "", minutes=a.minutes, save_every=a.save_every,
+                     threads=a.threads, env=env, ppo=ppo, dagger=dagger)  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m training.lbc.cli", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("train", help="train the teacher (PPO) or the student (DAgger)")
+    t.add_argument("--stage", choices=("teacher", "student"), required=True)
+    t.add_argument("--iterations", type=int, default=100)
+    t.add_argument("--envs", type=int, default=16)
+    t.add_argument("--out", required=True)
+    t.add_argument("--resume", default="", help="run folder of the same stage to continue")
+    t.add_argument("--teacher", default="", help="teacher run folder (student stage)")
+    t.add_argument("--minutes", type=float, default=0.0, help="wall-clock cap (0 = none)")
+    t.add_argument("--save-every", type=int, default=25)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--hands", choices=("rigid", "sim"), default="rigid")
+    t.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    t.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE")
+    a = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    cfg = build_config(a)
+    (train_teacher if a.stage == "teacher" else train_student)(cfg)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
