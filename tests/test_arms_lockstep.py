@@ -14,7 +14,8 @@ from common.bus import BusConfig, ZenohBus
 from services.ik.model import build_ik_model
 from tests.conftest import ROOT, htd_cmd, wait_for
 
-TARGET = np.array([[0.22, 0.22, 0.10], [0.24, -0.20, 0.15]])
+# in front of the table edge (x 0.22 m): a hand sent over it from below catches under it
+TARGET = np.array([[0.17, 0.22, 0.12], [0.17, -0.20, 0.15]])
 PALM_IN = np.array([[np.sqrt(0.5), np.sqrt(0.5), 0, 0], [np.sqrt(0.5), -np.sqrt(0.5), 0, 0]])
 
 
