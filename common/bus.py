@@ -130,13 +130,18 @@ class Counters:
 
 
 class Publisher(Generic[M]):
-    """Publishes one topic. `put` encodes into a reused buffer: one copy per field."""
+    """Publishes one topic. `put` encodes into a reused buffer: one copy per field.
+
+    `loan()` hands out a message whose fields live in that buffer (fill it in place and
+    `put` it: no field copy), and `forward(msg)` re-sends a received message's buffer
+    unchanged (a relay: origin's sequence number and stamps, no re-encode).
+    """
 
     def __init__(
         self,
         key: str,
         topic: Topic,
-        send: Callable[[bytearray], None],
+        send: Callable[[bytes | bytearray], None],
         close: Callable[[], None] = lambda: None,
     ) -> None:
         self.topic = topic
@@ -153,6 +158,24 @@ class Publisher(Generic[M]):
         msg.seq, msg.sim_ns, msg.wall_ns = self.seq, sim_ns, wall
         self.seq += 1
         self._send(self._enc.buf)  # type: ignore[arg-type]
+
+    def loan(self, dims: tuple[int, ...] = ()) -> M:
+        """A message of this topic's type backed by the send buffer (see `Encoder.loan`).
+
+        The transport copies the buffer during `put`, so the loan may be rewritten as
+        soon as `put` returns. `dims` are the values of the type's dynamic dimensions.
+        """
+        return self._enc.loan(self.topic.type, dims)  # type: ignore[return-value]
+
+    def forward(self, msg: Message) -> None:
+        """Re-send a received message of this topic's type byte for byte (a relay)."""
+        data = msg.wire()
+        if type(msg) is not self.topic.type or data is None:
+            raise ValueError(
+                f"{self.key}: forward takes a received {self.topic.type.__name__}; "
+                f"got {type(msg).__name__}{'' if data is not None else ' not from the bus'}"
+            )
+        self._send(data)
 
     def close(self) -> None:
         self._close()

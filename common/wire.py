@@ -137,7 +137,7 @@ class Message:
     SCHEMA_HASH: ClassVar[int] = 0
     _layouts: ClassVar[dict[tuple[int, ...], Layout]]
 
-    __slots__ = ("_values", "seq", "sim_ns", "wall_ns")
+    __slots__ = ("_values", "seq", "sim_ns", "wall_ns", "_wire")
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
@@ -181,6 +181,7 @@ class Message:
         self.seq = 0
         self.sim_ns = 0
         self.wall_ns = 0
+        self._wire: bytes | None = None
 
     def __repr__(self) -> str:
         parts = ", ".join(f"{k}={v.dtype}{list(v.shape)}" for k, v in self._values.items())
@@ -274,13 +275,20 @@ class Message:
             values[name] = arr
         msg._values = values
         msg.seq, msg.sim_ns, msg.wall_ns = seq, sim_ns, wall_ns
+        msg._wire = data if isinstance(data, bytes) else None
         return msg
+
+    def wire(self) -> bytes | None:
+        """The received buffer this message was decoded from (bytes only), else None."""
+        return self._wire
 
 
 class Encoder:
     """Encodes messages into one reused buffer through field views made once per layout.
 
-    One copy per field, straight into the buffer; publishers keep one Encoder each.
+    One copy per field, straight into the buffer; publishers keep one Encoder each. A
+    message from `loan` has the buffer's own views as its fields: filling it in place is
+    the only copy, and `encode` then writes the header alone.
     """
 
     def __init__(self, buf: bytearray | memoryview | None = None) -> None:
@@ -306,6 +314,21 @@ class Encoder:
             struct.pack_into(f"<{len(dims)}I", self.buf, HEADER_SIZE, *dims)
         return lay
 
+    def loan(self, cls: type[M], dims: tuple[int, ...] = ()) -> M:
+        """A message of `cls` whose field arrays are writable views into this buffer.
+
+        Write the fields in place (e.g. render straight into `loan(Image, (h, w)).rgb`),
+        then `encode` it: no field is copied. The views stay valid until the encoder is
+        prepared for another type or dims; a stale loan is encoded by copy, never wrongly.
+        """
+        lay = self._layout
+        if self._key != (cls, dims) or lay is None:
+            lay = self._prepare(cls, dims)
+        msg = cls.__new__(cls)
+        msg._values = dict(zip(self._names, self._views, strict=True))
+        msg.seq, msg.sim_ns, msg.wall_ns, msg._wire = 0, 0, 0, None
+        return msg
+
     def encode(self, msg: Message, seq: int, sim_ns: int, wall_ns: int) -> int:
         cls = type(msg)
         dims = msg.dims() if cls.SYMBOLS else ()
@@ -328,6 +351,8 @@ class Encoder:
         values = msg._values
         for name, view in zip(self._names, self._views, strict=True):
             arr = values[name]
+            if arr is view:  # a loaned field, already in place
+                continue
             if arr.shape != view.shape:
                 raise ValueError(f"{cls.__name__}.{name}: shape {arr.shape}, schema {view.shape}")
             view[...] = arr

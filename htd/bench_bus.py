@@ -3,10 +3,13 @@
 For each payload size the pinger sends, the echo process answers, and the round trip
 is timed. Raw: bytes through a plain zenoh publisher on the same session (same config,
 congestion control BLOCK like the bus), the receiver does `np.frombuffer`. HTD: the
-project's message types through `Publisher`/`Subscriber` (encode into a reused buffer,
-shared memory for large payloads, decode into read-only views); the echo re-publishes
-the decoded message, so encode and decode are paid on both sides. Raw and HTD alternate
-in blocks so that machine noise hits both alike.
+project's message types through `Publisher`/`Subscriber`, done the way raw does it:
+the pinger fills a loaned message once (`Publisher.loan`: the fields live in the send
+buffer, each put writes only the header), the echo decodes (header checks, read-only
+views) and forwards what it received (`Publisher.forward`, as a relay does). The "copy"
+variant is the plain path: `put` of a message built from the caller's arrays (one copy
+per field into the reused buffer) and an echo that re-encodes the decoded message. Raw,
+HTD and copy alternate in blocks so that machine noise hits them alike.
 """
 
 from __future__ import annotations
@@ -85,7 +88,14 @@ def echo(rendezvous: str) -> None:
             for n, _, _ in CASES
         }
         htd = [
-            (bus.subscriber(t), bus.publisher(Topic(t.suffix + "/pong", t.type)))
+            (bus.subscriber(t), bus.publisher(Topic(t.suffix + "/pong", t.type)), False)
+            for _, t, _ in CASES
+        ] + [
+            (
+                bus.subscriber(Topic(t.suffix + "/copy", t.type)),
+                bus.publisher(Topic(t.suffix + "/copy/pong", t.type)),
+                True,
+            )
             for _, t, _ in CASES
         ]
         bus.declare_token("bench-echo")
@@ -96,10 +106,13 @@ def echo(rendezvous: str) -> None:
                     data = s.payload.to_bytes()
                     np.frombuffer(data, np.uint8)
                     raw_pubs[n].put(data)
-            for htd_sub, htd_pub in htd:
+            for htd_sub, htd_pub, copy in htd:
                 m = htd_sub.try_recv()
                 if m is not None:
-                    htd_pub.put(m, m.sim_ns)
+                    if copy:
+                        htd_pub.put(m, m.sim_ns)
+                    else:
+                        htd_pub.forward(m)
 
 
 def _raw_block(pub: Any, sub: Any, payload: bytes, n: int) -> list[float]:
@@ -150,18 +163,26 @@ def _ping(cfg: BusConfig, round_trips: int, warmup: int) -> dict[str, Any]:
             )
             pub = bus.publisher(topic)
             sub = bus.subscriber(Topic(topic.suffix + "/pong", topic.type))
+            copy_pub = bus.publisher(Topic(topic.suffix + "/copy", topic.type))
+            copy_sub = bus.subscriber(Topic(topic.suffix + "/copy/pong", topic.type))
             msg = make()
+            loaned = pub.loan(msg.dims())
+            for name, arr in msg.arrays().items():
+                loaned.arrays()[name][...] = arr
             payload = bytes(size)
             time.sleep(0.2)
             _raw_block(raw_pub, raw_sub, payload, warmup)
-            _htd_block(pub, sub, msg, warmup)
+            _htd_block(pub, sub, loaned, warmup)
+            _htd_block(copy_pub, copy_sub, msg, warmup)
             raw: list[float] = []
             htd: list[float] = []
+            cp: list[float] = []
             while len(raw) < round_trips:
                 k = min(BLOCK, round_trips - len(raw))
                 raw += _raw_block(raw_pub, raw_sub, payload, k)
-                htd += _htd_block(pub, sub, msg, k)
-            r, h = np.array(raw) * 1e6, np.array(htd) * 1e6
+                htd += _htd_block(pub, sub, loaned, k)
+                cp += _htd_block(copy_pub, copy_sub, msg, k)
+            r, h, c = np.array(raw) * 1e6, np.array(htd) * 1e6, np.array(cp) * 1e6
             results.append(
                 {
                     "payload_bytes": size,
@@ -171,14 +192,17 @@ def _ping(cfg: BusConfig, round_trips: int, warmup: int) -> dict[str, Any]:
                     "htd_p50_us": round(float(np.percentile(h, 50)), 1),
                     "htd_p99_us": round(float(np.percentile(h, 99)), 1),
                     "p50_ratio": round(float(np.percentile(h, 50) / np.percentile(r, 50)), 3),
+                    "htd_copy_p50_us": round(float(np.percentile(c, 50)), 1),
+                    "htd_copy_p99_us": round(float(np.percentile(c, 99)), 1),
+                    "copy_p50_ratio": round(float(np.percentile(c, 50) / np.percentile(r, 50)), 3),
                     "shm": getattr(sub._source, "shm_received", 0) > 0,
                     "round_trips": round_trips,
                 }
             )
             for x in (raw_pub, raw_sub):
                 x.undeclare()
-            pub.close()
-            sub.close()
+            for y in (pub, sub, copy_pub, copy_sub):
+                y.close()
     return {"results": results}
 
 
@@ -198,7 +222,9 @@ def main(argv: list[str] | None = None) -> int:
             print(
                 f"{r['payload_bytes']:>8d} B  raw p50 {r['raw_p50_us']:7.1f} us "
                 f"p99 {r['raw_p99_us']:7.1f}  htd p50 {r['htd_p50_us']:7.1f} us "
-                f"p99 {r['htd_p99_us']:7.1f}  ratio {r['p50_ratio']:.3f}  shm {r['shm']}"
+                f"p99 {r['htd_p99_us']:7.1f}  ratio {r['p50_ratio']:.3f}  "
+                f"copy p50 {r['htd_copy_p50_us']:7.1f} us ratio {r['copy_p50_ratio']:.3f}  "
+                f"shm {r['shm']}"
             )
     return 0
 

@@ -10,7 +10,14 @@ import pytest
 from common.bus import BusConfig
 from common.clock import RateClock, Schedule
 from common.membus import MemBus
-from common.messages import CMD_BODY, TARGET_LOWER, BodyCommand, EpisodeEvent, LowerTarget
+from common.messages import (
+    CMD_BODY,
+    TARGET_LOWER,
+    BodyCommand,
+    EpisodeEvent,
+    LowerTarget,
+    Topic,
+)
 from common.service import Service, ServiceConfig, Tick
 
 
@@ -137,3 +144,26 @@ def test_episode_started_hook_sees_start_events_only() -> None:
     pub.put(EpisodeEvent(event=0, seed=6), sim_ns=0)
     t.join(timeout=10)
     assert svc.starts == [5, 6]
+
+
+def test_a_loaned_message_is_published_and_a_received_one_forwarded_unchanged() -> None:
+    bus = MemBus()
+    relay_in = bus.subscriber(CMD_BODY, mode="fifo")
+    out = Topic("relay/body", BodyCommand)
+    relay_out = bus.publisher(out)
+    sink = bus.subscriber(out, mode="fifo")
+    pub = bus.publisher(CMD_BODY)
+    loan = pub.loan()
+    for i, h in enumerate((0.5, 0.7)):
+        loan.height[...] = h  # written in place, sent with a fresh header
+        pub.put(loan, sim_ns=1000 * i, wall_ns=7)
+        got = relay_in.try_recv()
+        assert got is not None and float(got.height) == pytest.approx(h) and got.seq == i
+        relay_out.forward(got)
+        fwd = sink.try_recv()
+        assert fwd is not None and fwd.wire() == got.wire()
+        assert (fwd.seq, fwd.sim_ns, fwd.wall_ns) == (i, 1000 * i, 7)
+    with pytest.raises(ValueError, match="received BodyCommand"):
+        relay_out.forward(BodyCommand(height=0.1))  # built here, never received
+    with pytest.raises(ValueError, match="received BodyCommand"):
+        relay_out.forward(LowerTarget.decode(LowerTarget().encode()))  # another type

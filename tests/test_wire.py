@@ -179,3 +179,35 @@ def test_fuzz_truncated_and_mutated_buffers(index: int, data: st.DataObject) -> 
     for b in (bytes(buf[:cut]), bytes(buf)):
         with contextlib.suppress(WireError):
             decode_any(b)
+
+
+def test_a_loaned_message_is_encoded_in_place_without_copying_its_fields() -> None:
+    enc = Encoder()
+    loan = enc.loan(m.Image, (4, 5))
+    loan.rgb[...] = 7
+    loan.rgb[1, 2] = (1, 2, 3)
+    assert np.shares_memory(loan.rgb, np.frombuffer(enc.buf, np.uint8))
+    enc.encode(loan, 3, 10, 20)
+    got = m.Image.decode(bytes(enc.buf))
+    assert got.seq == 3 and got.sim_ns == 10 and got.rgb.shape == (4, 5, 3)
+    assert got.rgb[1, 2].tolist() == [1, 2, 3] and int(got.rgb[0, 0, 0]) == 7
+    # a plain message through the same encoder is copied, and the loan sees it
+    enc.encode(m.Image(rgb=np.full((4, 5, 3), 9, np.uint8)), 4, 0, 0)
+    assert int(loan.rgb[0, 0, 0]) == 9
+    # a loan gone stale (encoder prepared for other dims since) is encoded by copy
+    enc.encode(m.Image(rgb=np.zeros((2, 2, 3), np.uint8)), 5, 0, 0)
+    enc.encode(loan, 6, 0, 0)
+    assert not np.shares_memory(loan.rgb, np.frombuffer(enc.buf, np.uint8))
+    assert m.Image.decode(bytes(enc.buf)).rgb.tolist() == loan.rgb.tolist()
+    fresh = enc.loan(m.Image, (2, 2))
+    fresh.rgb[...] = 5
+    enc.encode(fresh, 7, 0, 0)
+    assert m.Image.decode(bytes(enc.buf)).rgb.tolist() == np.full((2, 2, 3), 5).tolist()
+
+
+def test_decoded_messages_keep_their_received_buffer() -> None:
+    data = sample(m.HandForce).encode(9, 1, 2)
+    got = m.HandForce.decode(data)
+    assert got.wire() is data
+    assert m.HandForce.decode(bytearray(data)).wire() is None  # only immutable buffers
+    assert sample(m.HandForce).wire() is None
