@@ -292,6 +292,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_view)
 
     sub.add_parser("train", help="train a policy preset (see `htd train --help`)")
+    sub.add_parser("results", help="collect, train every preset, evaluate, write the table")
 
     p = sub.add_parser("policy", help="talk to the running policy service")
     psub = p.add_subparsers(dest="policy_cmd", required=True)
@@ -322,6 +323,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         from training.cli import train_main
 
         return int(train_main(argv[1:]) or 0)
+    if argv and argv[0] == "results":
+        from htd.results import main as results_main
+
+        return results_main(argv[1:])
     args = build_parser().parse_args(argv)
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
     # headless rendering by default (before anything imports mujoco); a user's setting wins

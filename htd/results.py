@@ -1,0 +1,234 @@
+"""`htd results`: the paper's comparison in simulation, end to end and resumable.
+
+    htd results --out results/insert_t --demos 40 --steps 3000 --eval-episodes 20
+
+Stages, each skipped when its output is already there (so a killed run resumes):
+
+1. collect: `htd collect` until OUT/recordings holds `--demos` episode files (new
+   episodes continue the seeds where the last ones stopped);
+2. train: `htd train --preset P` for every preset on the successful episodes, resumed
+   from OUT/runs/P/latest until it reaches `--steps`;
+3. eval: `htd eval` of each OUT/runs/P/latest on the same held-out seeds (evaluation
+   seeds are disjoint from collection seeds), one OUT/eval/P.json each;
+4. report: the table (success rate, score ± SEM, the paper's real-robot success next to
+   it) with the commands, data size, steps and wall times, written to `--doc`.
+
+Wall times and commands are kept in OUT/state.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from training.models.config import PRESETS
+
+# The paper's Insert-T success rates on the real robot (its comparison table).
+PAPER_INSERT_T: dict[str, float] = {
+    "act": 0.35,
+    "act_touch": 0.55,
+    "htd_no_touch_td": 0.60,
+    "htd_no_td": 0.45,
+    "htd_dream_raw": 0.65,
+    "htd": 0.70,
+}
+LABELS: dict[str, str] = {
+    "act": "ACT (vision + proprio)",
+    "act_touch": "ACT (+ force and tactile)",
+    "htd_no_touch_td": "HTD w/o touch and TD",
+    "htd_no_td": "HTD w/o TD",
+    "htd_dream_raw": "HTD dreaming raw tactile",
+    "htd": "HTD (dreaming latent tactile, full)",
+}
+
+
+class State:
+    """OUT/state.json: the commands run and their wall times, by stage."""
+
+    def __init__(self, out: Path) -> None:
+        self.path = out / "state.json"
+        self.data: dict[str, Any] = json.loads(self.path.read_text()) if self.path.exists() else {}
+
+    def add(self, stage: str, cmd: list[str], seconds: float) -> None:
+        runs = self.data.setdefault(stage, [])
+        runs.append({"cmd": " ".join(cmd), "wall_s": round(seconds, 1)})
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.data, indent=1))
+        tmp.replace(self.path)
+
+    def wall_s(self, stage: str) -> float:
+        return float(sum(r["wall_s"] for r in self.data.get(stage, [])))
+
+
+def htd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "htd.cli", *args]
+
+
+def _run(state: State, stage: str, cmd: list[str], stdout: Path | None = None) -> None:
+    shown = ["htd", *cmd[3:]]
+    print(f"[results] {stage}: {' '.join(shown)}", file=sys.stderr, flush=True)
+    t0 = time.monotonic()
+    if stdout is None:
+        rc = subprocess.call(cmd)
+    else:
+        tmp = stdout.with_suffix(".part")
+        with open(tmp, "w") as f:
+            rc = subprocess.call(cmd, stdout=f)
+        if rc == 0:
+            tmp.replace(stdout)
+    state.add(stage, shown, time.monotonic() - t0)
+    if rc != 0:
+        raise SystemExit(f"results: {stage} failed (exit {rc}): {' '.join(shown)}")
+
+
+def episode_files(rec: Path) -> list[Path]:
+    return sorted(p for p in rec.rglob("*.mcap") if not p.name.endswith(".foxglove.mcap"))
+
+
+def run_step(run: Path) -> int:
+    """The step of run/latest (0 if there is none)."""
+    latest = run / "latest"
+    if not latest.exists():
+        return 0
+    return int(latest.resolve().name.removeprefix("step_"))
+
+
+def collect(args: argparse.Namespace, out: Path, state: State) -> None:
+    rec = out / "recordings"
+    have = len(episode_files(rec)) if rec.exists() else 0
+    if have >= args.demos:
+        return
+    cmd = htd("collect", "--task", args.task, "--episodes", str(args.demos - have),
+              "--out", str(rec), "--seed", str(args.collect_seed + have),
+              *sum((["--set", s] for s in args.collect_set), []))  # fmt: skip
+    _run(state, "collect", cmd)
+
+
+def train(args: argparse.Namespace, out: Path, state: State, preset: str) -> None:
+    run = out / "runs" / preset
+    if run_step(run) >= args.steps:
+        return
+    cmd = htd("train", "--preset", preset, "--data", str(out / "recordings"), "--out", str(run),
+              "--steps", str(args.steps), "--set", f"episodes={args.train_episodes}",
+              *sum((["--set", s] for s in args.train_set), []))  # fmt: skip
+    if run_step(run) > 0:
+        cmd += ["--resume", "latest"]
+    _run(state, f"train/{preset}", cmd)
+
+
+def evaluate(args: argparse.Namespace, out: Path, state: State, preset: str) -> None:
+    dest = out / "eval" / f"{preset}.json"
+    if dest.exists():
+        return
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    cmd = htd("eval", "--task", args.task, "--checkpoint", str(out / "runs" / preset / "latest"),
+              "--episodes", str(args.eval_episodes), "--json")  # fmt: skip
+    _run(state, f"eval/{preset}", cmd, stdout=dest)
+
+
+def data_summary(rec: Path) -> dict[str, Any]:
+    """Episode count, successes and total sim duration of the recordings (from their events)."""
+    from training.episodes import _window
+
+    n = ok = 0
+    seconds = 0.0
+    for path in episode_files(rec):
+        start, stop, info = _window(path)
+        n += 1
+        ok += bool(info.get("success"))
+        if start is not None and stop is not None:
+            seconds += (stop - start) / 1e9
+    return {"episodes": n, "successes": ok, "sim_seconds": round(seconds, 1)}
+
+
+def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]) -> str:
+    data = data_summary(out / "recordings")
+    rows = []
+    seeds: list[int] = []
+    for p in presets:
+        path = out / "eval" / f"{p}.json"
+        paper = PAPER_INSERT_T.get(p, "–")
+        if not path.exists():
+            rows.append(f"| {LABELS.get(p, p)} (`{p}`) | – | – | {paper} | – |")
+            continue
+        s = json.loads(path.read_text())
+        seeds = s.get("seeds", seeds) or [e.get("seed") for e in s.get("per_episode", [])]
+        rows.append(
+            f"| {LABELS.get(p, p)} (`{p}`) | {s['success_rate']:.2f} "
+            f"| {s['score_mean']:.3f} ± {s['score_sem']:.3f} | {paper} "
+            f"| {run_step(out / 'runs' / p)} |"
+        )
+    lines = [
+        "# Results: the paper's comparison in simulation (insert_t)",
+        "",
+        f"Produced by `htd results --out {out} --demos {args.demos} --steps {args.steps} "
+        f"--eval-episodes {args.eval_episodes}` on {platform.node() or 'this machine'} "
+        f"({platform.machine()}, CPU only unless stated). Every number below comes from the "
+        "files under that folder; rerunning the command resumes or reproduces it.",
+        "",
+        f"- Demonstrations: {data['episodes']} scripted-operator episodes "
+        f"({data['successes']} successful, used for training with "
+        f"`episodes={args.train_episodes}`), {data['sim_seconds']} s of sim time; "
+        f"collection wall time {state.wall_s('collect') / 60:.1f} min.",
+        f"- Training: {args.steps} steps per model, same data, batch and schedule; wall time "
+        + ", ".join(f"{p} {state.wall_s(f'train/{p}') / 60:.1f} min" for p in presets)
+        + ".",
+        f"- Evaluation: {args.eval_episodes} held-out seeds, the same for every model "
+        f"({', '.join(map(str, seeds[:3]))}{', ...' if len(seeds) > 3 else ''}); wall time "
+        + ", ".join(f"{p} {state.wall_s(f'eval/{p}') / 60:.1f} min" for p in presets)
+        + ".",
+        "",
+        "| model | success rate | task score (mean ± SEM) | paper, real robot | steps |",
+        "|---|---|---|---|---|",
+        *rows,
+        "",
+        "Commands run (from `state.json`):",
+        "",
+        *[f"    {r['cmd']}" for runs in state.data.values() for r in runs],
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="htd results", description=__doc__.split("\n")[0])
+    ap.add_argument("--out", required=True, help="folder for recordings, runs, eval JSON, state")
+    ap.add_argument("--task", default="insert_t")
+    ap.add_argument("--demos", type=int, default=40, help="episodes to collect")
+    ap.add_argument("--collect-seed", type=int, default=0)
+    ap.add_argument("--steps", type=int, default=3000, help="training steps per model")
+    ap.add_argument("--eval-episodes", type=int, default=20)
+    ap.add_argument("--presets", nargs="+", default=list(PRESETS), choices=PRESETS)
+    ap.add_argument("--train-episodes", default="success", choices=("all", "complete", "success"))
+    ap.add_argument("--collect-set", action="append", default=[], metavar="SERVICE.KEY=VALUE")
+    ap.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--doc", default="docs/results.md", help="where the table is written")
+    ap.add_argument("--stages", nargs="+", default=["collect", "train", "eval", "report"],
+                    choices=("collect", "train", "eval", "report"))  # fmt: skip
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    state = State(out)
+    if "collect" in args.stages:
+        collect(args, out, state)
+    for p in args.presets:
+        if "train" in args.stages:
+            train(args, out, state, p)
+    for p in args.presets:
+        if "eval" in args.stages:
+            evaluate(args, out, state, p)
+    if "report" in args.stages:
+        text = report(args, out, state, args.presets)
+        Path(args.doc).write_text(text)
+        print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

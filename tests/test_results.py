@@ -1,0 +1,74 @@
+"""`htd results`: which stages run again after an interruption, and the table it writes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from htd import results
+
+
+def _fake_run(calls: list[list[str]]) -> Any:
+    def run(state: results.State, stage: str, cmd: list[str], stdout: Path | None = None) -> None:
+        calls.append(cmd[3:])
+        state.add(stage, ["htd", *cmd[3:]], 1.5)
+        if stdout is not None:
+            preset = stdout.stem
+            stdout.write_text(json.dumps({
+                "task": "insert_t", "checkpoint": preset, "episodes": 2,
+                "success_rate": 0.5, "score_mean": 0.6, "score_sem": 0.1,
+                "per_episode": [{"seed": 1_000_000}, {"seed": 1_000_001}],
+            }))  # fmt: skip
+
+    return run
+
+
+def test_stages_resume_where_their_outputs_stop(tmp_path: Path, monkeypatch: Any) -> None:
+    out = tmp_path / "res"
+    rec = out / "recordings"
+    rec.mkdir(parents=True)
+    for i in range(3):  # 3 of 5 episodes already collected
+        (rec / f"ep{i}.mcap").write_bytes(b"")
+    (rec / "ep0.foxglove.mcap").write_bytes(b"")  # copies do not count
+    run_dir = out / "runs" / "act"
+    (run_dir / "step_0000040").mkdir(parents=True)
+    (run_dir / "latest").symlink_to("step_0000040")  # half trained
+    done = out / "runs" / "htd"
+    (done / "step_0000080").mkdir(parents=True)
+    (done / "latest").symlink_to("step_0000080")  # fully trained
+    calls: list[list[str]] = []
+    monkeypatch.setattr(results, "_run", _fake_run(calls))
+    monkeypatch.setattr(results, "data_summary", lambda rec: {
+        "episodes": 5, "successes": 4, "sim_seconds": 60.0})  # fmt: skip
+    doc = tmp_path / "results.md"
+    argv = ["--out", str(out), "--demos", "5", "--steps", "80", "--eval-episodes", "2",
+            "--presets", "act", "htd", "--doc", str(doc)]  # fmt: skip
+    assert results.main(argv) == 0
+    collect, train, *evals = calls
+    assert collect[:2] == ["collect", "--task"] and collect[collect.index("--episodes") + 1] == "2"
+    assert collect[collect.index("--seed") + 1] == "3"  # continues after seeds 0..2
+    assert train[:3] == ["train", "--preset", "act"] and train[-2:] == ["--resume", "latest"]
+    assert "episodes=success" in train
+    assert [e[e.index("--checkpoint") + 1].split("/")[-2] for e in evals] == ["act", "htd"]
+    text = doc.read_text()
+    assert "| ACT (vision + proprio) (`act`) | 0.50 | 0.600 ± 0.100 | 0.35 | 40 |" in text
+    assert "4 successful" in text and "htd eval --task insert_t" in text
+    # everything present: a second run starts nothing and rewrites the same table
+    calls.clear()
+    (run_dir / "latest").unlink()
+    (run_dir / "step_0000080").mkdir()
+    (run_dir / "latest").symlink_to("step_0000080")
+    for i in range(3, 5):
+        (rec / f"ep{i}.mcap").write_bytes(b"")
+    assert results.main(argv) == 0
+    assert calls == []
+
+
+def test_a_failed_stage_stops_the_run_with_its_command(tmp_path: Path) -> None:
+    state = results.State(tmp_path)
+    with pytest.raises(SystemExit, match="train/act failed"):
+        results._run(state, "train/act", ["python", "-c", "raise SystemExit(3)"])  # noqa: SLF001
+    assert state.data["train/act"][0]["cmd"]
