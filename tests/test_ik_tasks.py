@@ -134,6 +134,28 @@ def test_reduced_qp_equals_mink_dof_freezing(ik: IKModel, tasks: IKTasks) -> Non
     np.testing.assert_allclose(ours, ref, atol=1e-5)
 
 
+def test_reduced_qp_equals_mink_near_collisions(ik: IKModel, tasks: IKTasks) -> None:
+    """The arm-space QP (built without mink.build_ik) against mink's full QP with the
+    DofFreezingTask, along a path where hands come within detection range of the body."""
+    conf = _conf(ik)
+    pos0, quat0 = _wrist_pose(conf, ik)
+    inside = pos0.copy()
+    inside[0] = [0.05, 0.0, 0.2]  # the left palm frame inside the torso
+    inside[1] = [0.1, 0.05, -0.15]  # the right hand in front of the hips
+    set_wrist_targets(tasks, inside, quat0)
+    p = IKParams()
+    n_rows = 0
+    for _ in range(8):
+        ours = arm_velocity(conf, ik, tasks, p)
+        ref = mink.solve_ik(conf, tasks.objective, p.dt, p.solver, damping=1e-9,
+                            limits=tasks.limits, constraints=tasks.constraints)  # fmt: skip
+        np.testing.assert_allclose(ours, ref, atol=1e-5)
+        c = tasks.limits[-1].compute_qp_inequalities(conf, p.dt)
+        n_rows += 0 if c.h is None else len(c.h)
+        conf.integrate_inplace(ref, p.dt)
+    assert n_rows > 10  # collision rows were part of the problem
+
+
 def test_collision_limit_keeps_hand_out_of_torso(ik: IKModel, tasks: IKTasks) -> None:
     conf = _conf(ik)
     pos0, quat0 = _wrist_pose(conf, ik)

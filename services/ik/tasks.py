@@ -19,13 +19,20 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
+import daqp
 import mink
+import mujoco
 import numpy as np
 import qpsolvers
 
 from common import robot
 
 from .model import IKModel
+
+try:
+    from mink.lie import _lie_ops_c as _lie  # mink's C SE(3) ops (what its FrameTask uses)
+except ImportError:  # pragma: no cover
+    _lie = None  # type: ignore[assignment]
 
 
 @dataclass(frozen=True)
@@ -105,6 +112,7 @@ class IKTasks(NamedTuple):
     damping: mink.DampingTask
     limits: list[mink.Limit]
     constraints: list[mink.Task]  # holds legs and waist
+    qp: ArmQP  # the reduced QP's fixed data (built from the above)
 
     @property
     def objective(self) -> list[mink.Task]:
@@ -170,6 +178,7 @@ def make_tasks(ik: IKModel, p: IKParams) -> IKTasks:
         damping=mink.DampingTask(m, cost=p.damping_cost),
         limits=limits,
         constraints=[freeze],
+        qp=ArmQP(ik, limits, p.dt),
     )
 
 
@@ -212,13 +221,220 @@ def _targets(tasks: IKTasks) -> tuple[np.ndarray, np.ndarray]:
     return wxyz_xyz[:, 4:], wxyz_xyz[:, :4]
 
 
+class ArmQP:
+    """The reduced QP's fixed data, read once from the mink task set (see `arm_step`).
+
+    Arm dof addresses, the joint-limit and velocity-limit box, and for the collision limit:
+    the candidate geom pairs (mink's list), their bounding-sphere radii, and which arm dofs
+    move each body (the point Jacobians are assembled from joint axes, vectorised over pairs).
+    """
+
+    def __init__(self, ik: IKModel, limits: list[mink.Limit], dt: float) -> None:
+        m = ik.model
+        self.dof = ik.arm_dof.copy()
+        self.qpos = m.jnt_qposadr[m.dof_jntid[self.dof]].copy()
+        self.jnt = m.dof_jntid[self.dof].copy()
+        if not np.all(m.jnt_type[self.jnt] == mujoco.mjtJoint.mjJNT_HINGE):
+            raise ValueError("ArmQP: the arm joints must be hinges")
+        n = len(self.dof)
+        self.lower, self.upper = np.full(n, -np.inf), np.full(n, np.inf)
+        self.limit_gain = 1.0
+        self.step_max = np.full(n, np.inf)  # velocity limit [rad/s]; times dt per iteration
+        self.collision: ActiveCollisionLimit | None = None
+        for limit in limits:
+            if isinstance(limit, ActiveCollisionLimit):
+                self.collision = limit
+            elif isinstance(limit, mink.ConfigurationLimit):
+                on = np.isin(self.dof, limit.indices)
+                self.lower[on] = limit.lower[self.qpos[on]]
+                self.upper[on] = limit.upper[self.qpos[on]]
+                self.limit_gain = limit.gain
+            elif isinstance(limit, mink.VelocityLimit):
+                where = {int(d): k for k, d in enumerate(limit.indices)}
+                for k, d in enumerate(self.dof):
+                    if int(d) in where:
+                        self.step_max[k] = min(self.step_max[k], limit.limit[where[int(d)]])
+            else:
+                raise TypeError(f"ArmQP: unsupported limit {type(limit).__name__}")
+        # chain[b, k]: arm dof k moves body b
+        self.chain = np.zeros((m.nbody, n))
+        for b in range(m.nbody):
+            a = b
+            while a > 0:
+                self.chain[b, np.flatnonzero(m.dof_bodyid[self.dof] == a)] = 1.0
+                a = m.body_parentid[a]
+        c = self.collision
+        pairs = np.array(c.geom_id_pairs if c is not None else [], dtype=int).reshape(-1, 2)
+        self.pair_g1, self.pair_g2 = pairs[:, 0].copy(), pairs[:, 1].copy()
+        self.pair_b1, self.pair_b2 = m.geom_bodyid[self.pair_g1], m.geom_bodyid[self.pair_g2]
+        bound = m.geom_rbound[self.pair_g1] + m.geom_rbound[self.pair_g2]
+        unbounded = (m.geom_rbound[self.pair_g1] <= 0) | (m.geom_rbound[self.pair_g2] <= 0)
+        bound[unbounded] = np.inf  # never culled
+        if c is not None:
+            bound += c.collision_detection_distance
+        self.pair_bound_sq = bound * bound
+        self.g1, self.g2 = self.pair_g1.tolist(), self.pair_g2.tolist()
+        # scratch
+        self.step_dt = self.step_max * dt
+        self.jac = np.zeros((6, m.nv))
+        self.fromto_buf = np.zeros((len(pairs), 6))
+        self.dist_buf = np.zeros(len(pairs))
+        self.no_rows = (np.zeros((0, n)), np.zeros(0))
+        self.bupper = np.zeros(n + len(pairs))
+        self.blower = np.full(n + len(pairs), -1e30)
+        self.sense = np.zeros(n + len(pairs), dtype=np.intc)
+
+
+def _frame_residual(
+    task: mink.FrameTask, data: mujoco.MjData, model: mujoco.MjModel, body: int, qp: ArmQP
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """mink FrameTask's weighted residual (W, e, mu) on the arm columns only."""
+    target = task.transform_target_to_world
+    if target is None:
+        raise mink.TargetNotSet("IK wrist targets")
+    xmat, xpos = data.xmat[body], data.xpos[body]
+    jac = qp.jac
+    mujoco.mj_jacBody(model, data, jac[:3], jac[3:], body)
+    # body-frame Jacobian: both halves rotated into the frame (mink's rotation adjoint)
+    body_jac = (xmat.reshape(3, 3).T @ jac[:, qp.dof].reshape(2, 3, -1)).reshape(6, -1)
+    if _lie is not None:
+        frame = _lie.xmat_xpos_to_wxyz_xyz(xmat, xpos)
+        error = _lie.se3_rminus(target.wxyz_xyz, frame)
+        jlog = _lie.se3_jlog(_lie.se3_inverse_multiply(target.wxyz_xyz, frame))
+    else:  # pragma: no cover - mink without its C extension
+        cur = mink.SE3.from_rotation_and_translation(
+            mink.SO3.from_matrix(xmat.reshape(3, 3)), xpos.copy()
+        )
+        error = target.minus(cur)
+        jlog = (target.inverse() @ cur).jlog()
+    weighted_error = task.cost * (-task.gain * error)
+    weighted_jac = (-task.cost[:, None] * jlog) @ body_jac
+    return weighted_jac, weighted_error, task.lm_damping * float(weighted_error @ weighted_error)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (k, 3) arrays (np.cross costs ~10x more at this size)."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
+def _collision_rows(
+    data: mujoco.MjData, model: mujoco.MjModel, qp: ArmQP, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """ActiveCollisionLimit's rows (G, h) on the arm columns, as mink computes them.
+
+    Same bounding-sphere broad phase and mj_geomDistance narrow phase as mink. The rows
+    -sign * n . (J(p2) - J(p1)) are assembled for all pairs at once from the arm joints'
+    axes a_j and anchors x_j: n . (a_j x (p - x_j)) = a_j . (p x n) - (a_j x x_j) . n,
+    masked by which joints move each point's body (instead of two mj_jac calls per pair).
+    """
+    c = qp.collision
+    if c is None or not qp.g1:
+        return qp.no_rows
+    xpos = data.geom_xpos
+    diff = xpos[qp.pair_g1] - xpos[qp.pair_g2]
+    near = np.flatnonzero(np.einsum("ij,ij->i", diff, diff) <= qp.pair_bound_sq).tolist()
+    if not near:
+        return qp.no_rows
+    distmax = c.collision_detection_distance
+    g1, g2, ft, dist = qp.g1, qp.g2, qp.fromto_buf, qp.dist_buf
+    geom_distance = mujoco.mj_geomDistance
+    for i, k in enumerate(near):
+        dist[i] = geom_distance(model, data, g1[k], g2[k], distmax, ft[i])
+    n_near = len(near)
+    d = dist[:n_near]
+    hit = np.abs(d - distmax) >= 1e-12
+    if not hit.any():
+        return qp.no_rows
+    idx = np.asarray(near)[hit]
+    d = d[hit]
+    pts = ft[:n_near][hit]
+    p1, p2 = pts[:, :3], pts[:, 3:]
+    normal = p2 - p1
+    norm = np.sqrt(np.einsum("ij,ij->i", normal, normal))
+    normal /= np.where(norm > 0.0, norm, 1.0)[:, None]  # mju_normalize3 (zero stays zero)
+    axes = data.xaxis[qp.jnt]  # (n, 3) world joint axes
+    moment = _cross(axes, data.xanchor[qp.jnt])  # a_j x x_j
+    m_n = normal @ moment.T  # (K, n)
+    r2 = _cross(p2, normal) @ axes.T - m_n
+    r1 = _cross(p1, normal) @ axes.T - m_n
+    G = qp.chain[qp.pair_b2[idx]] * r2 - qp.chain[qp.pair_b1[idx]] * r1
+    G *= np.where(d >= 0.0, -1.0, 1.0)[:, None]
+    d_min = c.minimum_distance_from_collisions
+    h = np.where(d > d_min, c.gain * (d - d_min) / dt, 0.0) + c.bound_relaxation
+    keep = np.any(G != 0.0, axis=1)
+    if not keep.all():
+        G, h = G[keep], h[keep]
+    return G, h * dt
+
+
+def arm_step(conf: mink.Configuration, ik: IKModel, tasks: IKTasks, p: IKParams) -> np.ndarray:
+    """One differential-IK step on the arm dofs: the displacement dq (14,) [rad].
+
+    The QP that mink.build_ik assembles from tasks.objective and tasks.limits, restricted
+    to the 14 arm columns (the legs and waist are held: their displacement is zero), built
+    directly in that space and solved with daqp: joint and velocity limits as its simple
+    bounds, collision rows as general inequalities.
+    """
+    qp, model, data = tasks.qp, ik.model, conf.data
+    if p.solver != "daqp":
+        return arm_velocity_mink(conf, ik, tasks, p)[qp.dof] * p.dt
+    (W0, e0, mu0), (W1, e1, mu1) = (
+        _frame_residual(task, data, model, body, qp)
+        for task, body in zip(tasks.wrists, ik.wrist_body, strict=True)
+    )
+    H = W0.T @ W0 + W1.T @ W1
+    c = -(e0 @ W0 + e1 @ W1)
+    mu = 1e-9 + mu0 + mu1  # 1e-9: the global damping given to mink.build_ik
+    q = data.qpos
+    q_arm = q[qp.qpos]
+    diag = np.zeros(len(qp.dof))
+    for task in (tasks.posture, tasks.damping):  # J = I: diagonal terms
+        cost = task.cost[qp.dof]
+        diag += cost * cost
+        if task.gain != 0.0:
+            target = task.target_q
+            if target is None:
+                raise mink.TargetNotSet(type(task).__name__)
+            # error q - q* (hinge joints: mj_differentiatePos is the difference)
+            c += task.gain * cost * cost * (q_arm - target[qp.qpos])
+            if task.lm_damping:
+                we = task.cost * task.gain * (q - target)
+                mu += task.lm_damping * float(we @ we)
+    H.flat[:: len(qp.dof) + 1] += diag + mu
+    G, h = _collision_rows(data, model, qp, p.dt)
+    n, k = len(qp.dof), len(h)
+    bupper, blower = qp.bupper[: n + k], qp.blower[: n + k]
+    g = qp.limit_gain
+    np.minimum(g * (qp.upper - q_arm), qp.step_dt, out=bupper[:n])
+    np.maximum(g * (qp.lower - q_arm), -qp.step_dt, out=blower[:n])
+    bupper[n:] = h
+    x, _, exitflag, _ = daqp.solve(H, c, G, bupper, blower, qp.sense[: n + k])
+    if exitflag <= 0 or not np.all(np.isfinite(x)):
+        raise mink.NoSolutionFound(p.solver)
+    return np.asarray(x)
+
+
 def arm_velocity(conf: mink.Configuration, ik: IKModel, tasks: IKTasks, p: IKParams) -> np.ndarray:
     """One differential-IK step: the joint velocity (nv,) [rad/s], zero on legs and waist.
 
     Same answer as mink.solve_ik(..., constraints=tasks.constraints) (the DofFreezingTask),
-    computed on the 14 arm columns only: the frozen dofs are eliminated from mink's QP rather
-    than held by 15 equality rows, which halves the QP time.
+    computed on the 14 arm columns only (`arm_step`): the frozen dofs are eliminated from
+    the QP rather than held by 15 equality rows.
     """
+    v = np.zeros(ik.model.nv)
+    v[ik.arm_dof] = arm_step(conf, ik, tasks, p) / p.dt
+    return v
+
+
+def arm_velocity_mink(
+    conf: mink.Configuration, ik: IKModel, tasks: IKTasks, p: IKParams
+) -> np.ndarray:
+    """`arm_velocity` through mink.build_ik (the full QP, then the arm columns): the
+    reference the fast path is tested against, and the path for solvers other than daqp."""
     problem = mink.build_ik(conf, tasks.objective, p.dt, damping=1e-9, limits=tasks.limits)
     a = ik.arm_dof
     H, c = problem.P[np.ix_(a, a)], problem.q[a]
@@ -245,7 +461,8 @@ def solve(conf: mink.Configuration, ik: IKModel, tasks: IKTasks, p: IKParams) ->
     rot = quat_to_mat(quat)
     pe, re = wrist_errors(conf, ik, pos, rot)
     while iters < p.max_iters and not (pe.max() <= p.pos_tol and re.max() <= p.rot_tol):
-        conf.integrate_inplace(arm_velocity(conf, ik, tasks, p), p.dt)
+        conf.data.qpos[tasks.qp.qpos] += arm_step(conf, ik, tasks, p)  # hinges: q += dq
+        conf.update()
         iters += 1
         pe, re = wrist_errors(conf, ik, pos, rot)
     q_arm = conf.q[ik.body_qpos[robot.UPPER]].copy()
