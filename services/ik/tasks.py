@@ -16,6 +16,7 @@ moves only the 14 arm dofs.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -267,6 +268,8 @@ class ArmQP:
         pairs = np.array(c.geom_id_pairs if c is not None else [], dtype=int).reshape(-1, 2)
         self.pair_g1, self.pair_g2 = pairs[:, 0].copy(), pairs[:, 1].copy()
         self.pair_b1, self.pair_b2 = m.geom_bodyid[self.pair_g1], m.geom_bodyid[self.pair_g2]
+        # -(J(p2) - J(p1)) masks: the arm dofs that move geom 2's body minus geom 1's, negated
+        self.pair_chain = self.chain[self.pair_b1] - self.chain[self.pair_b2]
         bound = m.geom_rbound[self.pair_g1] + m.geom_rbound[self.pair_g2]
         unbounded = (m.geom_rbound[self.pair_g1] <= 0) | (m.geom_rbound[self.pair_g2] <= 0)
         bound[unbounded] = np.inf  # never culled
@@ -287,8 +290,9 @@ class ArmQP:
 
 def _frame_residual(
     task: mink.FrameTask, data: mujoco.MjData, model: mujoco.MjModel, body: int, qp: ArmQP
-) -> tuple[np.ndarray, np.ndarray, float]:
-    """mink FrameTask's weighted residual (W, e, mu) on the arm columns only."""
+) -> tuple[np.ndarray, np.ndarray, float, float, float]:
+    """mink FrameTask's weighted residual (W, e, mu) on the arm columns only, and the
+    frame's position [m] and rotation [rad] error."""
     target = task.transform_target_to_world
     if target is None:
         raise mink.TargetNotSet("IK wrist targets")
@@ -297,10 +301,11 @@ def _frame_residual(
     mujoco.mj_jacBody(model, data, jac[:3], jac[3:], body)
     # body-frame Jacobian: both halves rotated into the frame (mink's rotation adjoint)
     body_jac = (xmat.reshape(3, 3).T @ jac[:, qp.dof].reshape(2, 3, -1)).reshape(6, -1)
+    tgt = target.wxyz_xyz
     if _lie is not None:
         frame = _lie.xmat_xpos_to_wxyz_xyz(xmat, xpos)
-        error = _lie.se3_rminus(target.wxyz_xyz, frame)
-        jlog = _lie.se3_jlog(_lie.se3_inverse_multiply(target.wxyz_xyz, frame))
+        error = _lie.se3_rminus(tgt, frame)
+        jlog = _lie.se3_jlog(_lie.se3_inverse_multiply(tgt, frame))
     else:  # pragma: no cover - mink without its C extension
         cur = mink.SE3.from_rotation_and_translation(
             mink.SO3.from_matrix(xmat.reshape(3, 3)), xpos.copy()
@@ -309,16 +314,18 @@ def _frame_residual(
         jlog = (target.inverse() @ cur).jlog()
     weighted_error = task.cost * (-task.gain * error)
     weighted_jac = (-task.cost[:, None] * jlog) @ body_jac
-    return weighted_jac, weighted_error, task.lm_damping * float(weighted_error @ weighted_error)
+    mu = task.lm_damping * float(weighted_error @ weighted_error)
+    dp = xpos - tgt[4:]
+    # the rotation part of the SE(3) log is the relative rotation's axis * angle
+    return weighted_jac, weighted_error, mu, math.sqrt(dp @ dp), math.sqrt(error[3:] @ error[3:])
+
+
+_CROSS_A, _CROSS_B = [1, 2, 0], [2, 0, 1]
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of (k, 3) arrays (np.cross costs ~10x more at this size)."""
-    out = np.empty_like(a)
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
+    """Row-wise cross product of (k, 3) arrays (np.cross costs more at this size)."""
+    return a[:, _CROSS_A] * b[:, _CROSS_B] - a[:, _CROSS_B] * b[:, _CROSS_A]
 
 
 def _collision_rows(
@@ -326,10 +333,12 @@ def _collision_rows(
 ) -> tuple[np.ndarray, np.ndarray]:
     """ActiveCollisionLimit's rows (G, h) on the arm columns, as mink computes them.
 
-    Same bounding-sphere broad phase and mj_geomDistance narrow phase as mink. The rows
-    -sign * n . (J(p2) - J(p1)) are assembled for all pairs at once from the arm joints'
-    axes a_j and anchors x_j: n . (a_j x (p - x_j)) = a_j . (p x n) - (a_j x x_j) . n,
-    masked by which joints move each point's body (instead of two mj_jac calls per pair).
+    Same bounding-sphere broad phase and mj_geomDistance narrow phase as mink. The row of a
+    pair with witness points p1, p2 and normal n = (p2 - p1) / |p2 - p1| is
+    -sign * n . (J(p2) - J(p1)); for arm joint j (axis a_j through x_j) that is
+    n . (a_j x (p - x_j)) = a_j . (p x n) - (a_j x x_j) . n, the same for p1 and p2 (p2 - p1
+    is along n), so J(p2) - J(p1) only differs in which joints move which body. Assembled
+    for all pairs at once instead of two mj_jac calls per pair.
     """
     c = qp.collision
     if c is None or not qp.g1:
@@ -342,47 +351,50 @@ def _collision_rows(
     distmax = c.collision_detection_distance
     g1, g2, ft, dist = qp.g1, qp.g2, qp.fromto_buf, qp.dist_buf
     geom_distance = mujoco.mj_geomDistance
-    for i, k in enumerate(near):
-        dist[i] = geom_distance(model, data, g1[k], g2[k], distmax, ft[i])
-    n_near = len(near)
-    d = dist[:n_near]
-    hit = np.abs(d - distmax) >= 1e-12
-    if not hit.any():
+    hit: list[int] = []
+    for k in near:
+        d = geom_distance(model, data, g1[k], g2[k], distmax, ft[len(hit)])
+        if abs(d - distmax) >= 1e-12:  # mink's test: distmax means out of range
+            dist[len(hit)] = d
+            hit.append(k)
+    k_hit = len(hit)
+    if not k_hit:
         return qp.no_rows
-    idx = np.asarray(near)[hit]
-    d = d[hit]
-    pts = ft[:n_near][hit]
-    p1, p2 = pts[:, :3], pts[:, 3:]
-    normal = p2 - p1
+    d = dist[:k_hit]
+    pts = ft[:k_hit]
+    normal = pts[:, 3:] - pts[:, :3]
     norm = np.sqrt(np.einsum("ij,ij->i", normal, normal))
-    normal /= np.where(norm > 0.0, norm, 1.0)[:, None]  # mju_normalize3 (zero stays zero)
-    axes = data.xaxis[qp.jnt]  # (n, 3) world joint axes
-    moment = _cross(axes, data.xanchor[qp.jnt])  # a_j x x_j
-    m_n = normal @ moment.T  # (K, n)
-    r2 = _cross(p2, normal) @ axes.T - m_n
-    r1 = _cross(p1, normal) @ axes.T - m_n
-    G = qp.chain[qp.pair_b2[idx]] * r2 - qp.chain[qp.pair_b1[idx]] * r1
-    G *= np.where(d >= 0.0, -1.0, 1.0)[:, None]
+    if norm.min() < mujoco.mjMINVAL:  # mju_normalize3 makes a zero vector (1, 0, 0)
+        normal[norm < mujoco.mjMINVAL] = (1.0, 0.0, 0.0)
+        norm[norm < mujoco.mjMINVAL] = 1.0
+    normal /= norm[:, None]
+    n_arm = len(qp.jnt)
+    # one cross product for the joints' moments a_j x x_j and the pairs' p1 x n
+    crossed = _cross(
+        np.concatenate([data.xaxis[qp.jnt], pts[:, :3]]),
+        np.concatenate([data.xanchor[qp.jnt], normal]),
+    )
+    lines = np.concatenate([data.xaxis[qp.jnt], -crossed[:n_arm]], axis=1)  # (n, 6)
+    wrench = np.concatenate([crossed[n_arm:], normal], axis=1)  # (k, 6)
+    G = (wrench @ lines.T) * qp.pair_chain[hit]  # pair_chain: -(chain[b2] - chain[b1])
+    if d.min() < 0.0:  # mink: sign +1 for penetrating pairs
+        G[d < 0.0] *= -1.0
     d_min = c.minimum_distance_from_collisions
-    h = np.where(d > d_min, c.gain * (d - d_min) / dt, 0.0) + c.bound_relaxation
-    keep = np.any(G != 0.0, axis=1)
+    # mink's gain * (d - d_min) / dt (0 within d_min) + relaxation, times dt: a displacement
+    h = np.maximum(d - d_min, 0.0) * c.gain + c.bound_relaxation * dt
+    keep = np.any(G, axis=1)
     if not keep.all():
-        G, h = G[keep], h[keep]
-    return G, h * dt
+        return G[keep], h[keep]
+    return G, h
 
 
-def arm_step(conf: mink.Configuration, ik: IKModel, tasks: IKTasks, p: IKParams) -> np.ndarray:
-    """One differential-IK step on the arm dofs: the displacement dq (14,) [rad].
-
-    The QP that mink.build_ik assembles from tasks.objective and tasks.limits, restricted
-    to the 14 arm columns (the legs and waist are held: their displacement is zero), built
-    directly in that space and solved with daqp: joint and velocity limits as its simple
-    bounds, collision rows as general inequalities.
-    """
+def _objective(
+    conf: mink.Configuration, ik: IKModel, tasks: IKTasks
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """mink's QP objective (H, c) on the arm columns, and the wrists' position and rotation
+    errors (2,) at conf (no extra forward kinematics)."""
     qp, model, data = tasks.qp, ik.model, conf.data
-    if p.solver != "daqp":
-        return arm_velocity_mink(conf, ik, tasks, p)[qp.dof] * p.dt
-    (W0, e0, mu0), (W1, e1, mu1) = (
+    (W0, e0, mu0, pe0, re0), (W1, e1, mu1, pe1, re1) = (
         _frame_residual(task, data, model, body, qp)
         for task, body in zip(tasks.wrists, ik.wrist_body, strict=True)
     )
@@ -405,7 +417,16 @@ def arm_step(conf: mink.Configuration, ik: IKModel, tasks: IKTasks, p: IKParams)
                 we = task.cost * task.gain * (q - target)
                 mu += task.lm_damping * float(we @ we)
     H.flat[:: len(qp.dof) + 1] += diag + mu
-    G, h = _collision_rows(data, model, qp, p.dt)
+    return H, c, np.array([pe0, pe1]), np.array([re0, re1])
+
+
+def _qp_step(
+    conf: mink.Configuration, ik: IKModel, tasks: IKTasks, p: IKParams, H: np.ndarray, c: np.ndarray
+) -> np.ndarray:
+    """Solve the arm QP with objective (H, c) and the limits at conf: dq (14,) [rad]."""
+    qp, data = tasks.qp, conf.data
+    q_arm = data.qpos[qp.qpos]
+    G, h = _collision_rows(data, ik.model, qp, p.dt)
     n, k = len(qp.dof), len(h)
     bupper, blower = qp.bupper[: n + k], qp.blower[: n + k]
     g = qp.limit_gain
@@ -416,6 +437,20 @@ def arm_step(conf: mink.Configuration, ik: IKModel, tasks: IKTasks, p: IKParams)
     if exitflag <= 0 or not np.all(np.isfinite(x)):
         raise mink.NoSolutionFound(p.solver)
     return np.asarray(x)
+
+
+def arm_step(conf: mink.Configuration, ik: IKModel, tasks: IKTasks, p: IKParams) -> np.ndarray:
+    """One differential-IK step on the arm dofs: the displacement dq (14,) [rad].
+
+    The QP that mink.build_ik assembles from tasks.objective and tasks.limits, restricted
+    to the 14 arm columns (the legs and waist are held: their displacement is zero), built
+    directly in that space and solved with daqp: joint and velocity limits as its simple
+    bounds, collision rows as general inequalities.
+    """
+    if p.solver != "daqp":
+        return arm_velocity_mink(conf, ik, tasks, p)[tasks.qp.dof] * p.dt
+    H, c, _, _ = _objective(conf, ik, tasks)
+    return _qp_step(conf, ik, tasks, p, H, c)
 
 
 def arm_velocity(conf: mink.Configuration, ik: IKModel, tasks: IKTasks, p: IKParams) -> np.ndarray:
@@ -456,15 +491,22 @@ def solve(conf: mink.Configuration, ik: IKModel, tasks: IKTasks, p: IKParams) ->
     conf is integrated in place (legs and waist stay exactly where they were). Raises
     mink.NoSolutionFound if the QP fails (the caller holds its last output).
     """
-    pos, quat = _targets(tasks)
+    qpos = tasks.qp.qpos
     iters = 0
-    rot = quat_to_mat(quat)
-    pe, re = wrist_errors(conf, ik, pos, rot)
-    while iters < p.max_iters and not (pe.max() <= p.pos_tol and re.max() <= p.rot_tol):
-        conf.data.qpos[tasks.qp.qpos] += arm_step(conf, ik, tasks, p)  # hinges: q += dq
+    while True:
+        if p.solver == "daqp":
+            H, c, pe, re = _objective(conf, ik, tasks)  # errors come with the objective
+        else:
+            pe, re = wrist_errors(conf, ik, *_targets(tasks))
+        converged = bool(pe.max() <= p.pos_tol and re.max() <= p.rot_tol)
+        if converged or iters >= p.max_iters:
+            break
+        if p.solver == "daqp":
+            dq = _qp_step(conf, ik, tasks, p, H, c)
+        else:
+            dq = arm_velocity_mink(conf, ik, tasks, p)[tasks.qp.dof] * p.dt
+        conf.data.qpos[qpos] += dq  # hinge joints: mj_integratePos is q + dq
         conf.update()
         iters += 1
-        pe, re = wrist_errors(conf, ik, pos, rot)
     q_arm = conf.q[ik.body_qpos[robot.UPPER]].copy()
-    converged = bool(pe.max() <= p.pos_tol and re.max() <= p.rot_tol)
     return IKResult(q_arm, pe, re, iters, converged)
