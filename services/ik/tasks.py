@@ -233,6 +233,11 @@ class ArmQP:
     def __init__(self, ik: IKModel, limits: list[mink.Limit], dt: float) -> None:
         m = ik.model
         self.dof = ik.arm_dof.copy()
+        contiguous = bool(np.all(np.diff(self.dof) == 1))
+        # columns of the arm dofs in an (., nv) array: a slice (a view) when contiguous
+        self.dof_cols: slice | np.ndarray = (
+            slice(int(self.dof[0]), int(self.dof[-1]) + 1) if contiguous else self.dof
+        )
         self.qpos = m.jnt_qposadr[m.dof_jntid[self.dof]].copy()
         self.jnt = m.dof_jntid[self.dof].copy()
         if not np.all(m.jnt_type[self.jnt] == mujoco.mjtJoint.mjJNT_HINGE):
@@ -299,21 +304,21 @@ def _frame_residual(
     xmat, xpos = data.xmat[body], data.xpos[body]
     jac = qp.jac
     mujoco.mj_jacBody(model, data, jac[:3], jac[3:], body)
-    # body-frame Jacobian: both halves rotated into the frame (mink's rotation adjoint)
-    body_jac = (xmat.reshape(3, 3).T @ jac[:, qp.dof].reshape(2, 3, -1)).reshape(6, -1)
     tgt = target.wxyz_xyz
     if _lie is not None:
         frame = _lie.xmat_xpos_to_wxyz_xyz(xmat, xpos)
         error = _lie.se3_rminus(tgt, frame)
         jlog = _lie.se3_jlog(_lie.se3_inverse_multiply(tgt, frame))
+        adjoint = _lie.se3_rotation_adjoint_from_xmat(xmat)  # world-aligned -> body frame
     else:  # pragma: no cover - mink without its C extension
-        cur = mink.SE3.from_rotation_and_translation(
-            mink.SO3.from_matrix(xmat.reshape(3, 3)), xpos.copy()
-        )
+        rot = mink.SO3.from_matrix(xmat.reshape(3, 3))
+        cur = mink.SE3.from_rotation_and_translation(rot, xpos.copy())
         error = target.minus(cur)
         jlog = (target.inverse() @ cur).jlog()
+        adjoint = mink.SE3.from_rotation(rot.inverse()).adjoint()
     weighted_error = task.cost * (-task.gain * error)
-    weighted_jac = (-task.cost[:, None] * jlog) @ body_jac
+    # mink: cost * (-jlog @ (adjoint @ J)), with J cut to the arm columns
+    weighted_jac = ((-task.cost[:, None] * jlog) @ adjoint) @ jac[:, qp.dof_cols]
     mu = task.lm_damping * float(weighted_error @ weighted_error)
     dp = xpos - tgt[4:]
     # the rotation part of the SE(3) log is the relative rotation's axis * angle
