@@ -222,6 +222,12 @@ def _targets(tasks: IKTasks) -> tuple[np.ndarray, np.ndarray]:
     return wxyz_xyz[:, 4:], wxyz_xyz[:, :4]
 
 
+def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
+    if len(idx) and np.all(np.diff(idx) == 1):
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
+
+
 class ArmQP:
     """The reduced QP's fixed data, read once from the mink task set (see `arm_step`).
 
@@ -233,12 +239,9 @@ class ArmQP:
     def __init__(self, ik: IKModel, limits: list[mink.Limit], dt: float) -> None:
         m = ik.model
         self.dof = ik.arm_dof.copy()
-        contiguous = bool(np.all(np.diff(self.dof) == 1))
-        # columns of the arm dofs in an (., nv) array: a slice (a view) when contiguous
-        self.dof_cols: slice | np.ndarray = (
-            slice(int(self.dof[0]), int(self.dof[-1]) + 1) if contiguous else self.dof
-        )
         self.qpos = m.jnt_qposadr[m.dof_jntid[self.dof]].copy()
+        # the same addresses as slices (views, cheaper than fancy indexing) when contiguous
+        self.dof_cols, self.qpos_cols = _as_slice(self.dof), _as_slice(self.qpos)
         self.jnt = m.dof_jntid[self.dof].copy()
         if not np.all(m.jnt_type[self.jnt] == mujoco.mjtJoint.mjJNT_HINGE):
             raise ValueError("ArmQP: the arm joints must be hinges")
@@ -403,25 +406,24 @@ def _objective(
         _frame_residual(task, data, model, body, qp)
         for task, body in zip(tasks.wrists, ik.wrist_body, strict=True)
     )
-    H = W0.T @ W0 + W1.T @ W1
-    c = -(e0 @ W0 + e1 @ W1)
+    W = np.concatenate((W0, W1))
+    H = W.T @ W
+    c = -(np.concatenate((e0, e1)) @ W)
     mu = 1e-9 + mu0 + mu1  # 1e-9: the global damping given to mink.build_ik
     q = data.qpos
-    q_arm = q[qp.qpos]
-    diag = np.zeros(len(qp.dof))
-    for task in (tasks.posture, tasks.damping):  # J = I: diagonal terms
+    for task in (tasks.posture, tasks.damping):  # J = I: diagonal cost^2, error q - q*
         cost = task.cost[qp.dof]
-        diag += cost * cost
+        H.flat[:: len(qp.dof) + 1] += cost * cost
         if task.gain != 0.0:
             target = task.target_q
             if target is None:
                 raise mink.TargetNotSet(type(task).__name__)
-            # error q - q* (hinge joints: mj_differentiatePos is the difference)
-            c += task.gain * cost * cost * (q_arm - target[qp.qpos])
+            # hinge joints: mj_differentiatePos(q*, q) is q - q*
+            c += task.gain * cost * cost * (q[qp.qpos_cols] - target[qp.qpos_cols])
             if task.lm_damping:
                 we = task.cost * task.gain * (q - target)
                 mu += task.lm_damping * float(we @ we)
-    H.flat[:: len(qp.dof) + 1] += diag + mu
+    H.flat[:: len(qp.dof) + 1] += mu
     return H, c, np.array([pe0, pe1]), np.array([re0, re1])
 
 
@@ -430,7 +432,7 @@ def _qp_step(
 ) -> np.ndarray:
     """Solve the arm QP with objective (H, c) and the limits at conf: dq (14,) [rad]."""
     qp, data = tasks.qp, conf.data
-    q_arm = data.qpos[qp.qpos]
+    q_arm = data.qpos[qp.qpos_cols]
     G, h = _collision_rows(data, ik.model, qp, p.dt)
     n, k = len(qp.dof), len(h)
     bupper, blower = qp.bupper[: n + k], qp.blower[: n + k]
@@ -496,7 +498,7 @@ def solve(conf: mink.Configuration, ik: IKModel, tasks: IKTasks, p: IKParams) ->
     conf is integrated in place (legs and waist stay exactly where they were). Raises
     mink.NoSolutionFound if the QP fails (the caller holds its last output).
     """
-    qpos = tasks.qp.qpos
+    qpos = tasks.qp.qpos_cols
     iters = 0
     while True:
         if p.solver == "daqp":
