@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from common import robot
+from services.ik import tasks as ik_tasks
 from services.ik.bench import sample_targets
 from services.ik.model import IKModel, build_ik_model
 from services.ik.tasks import (
@@ -20,6 +21,7 @@ from services.ik.tasks import (
     nominal_q,
     set_wrist_targets,
     solve,
+    wrist_errors,
 )
 
 
@@ -154,6 +156,29 @@ def test_reduced_qp_equals_mink_near_collisions(ik: IKModel, tasks: IKTasks) -> 
         n_rows += 0 if c.h is None else len(c.h)
         conf.integrate_inplace(ref, p.dt)
     assert n_rows > 10  # collision rows were part of the problem
+
+
+def test_reported_errors_and_solver_paths(
+    ik: IKModel, tasks: IKTasks, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """solve's residuals (from the SE(3) log) equal wrist_errors' (from the rotation
+    matrices); the qpsolvers path (any solver but daqp) gives daqp's direct answer."""
+    pos, quat = sample_targets(ik, 4, np.random.default_rng(5))
+    p = IKParams(max_iters=3)  # stop short: residuals well above zero
+    results = []
+    for direct in (True, False):
+        if not direct:
+            monkeypatch.setattr(ik_tasks, "_DIRECT_SOLVERS", frozenset())
+        for k in range(len(pos)):
+            conf = _conf(ik)
+            set_wrist_targets(tasks, pos[k], quat[k])
+            res = solve(conf, ik, tasks, p)
+            pe, re = wrist_errors(conf, ik, pos[k], quat[k])
+            np.testing.assert_allclose(res.pos_err, pe, atol=1e-12)
+            np.testing.assert_allclose(res.rot_err, re, atol=1e-7)
+            assert res.pos_err.max() > 1e-3
+            results.append(res.q_arm)
+    np.testing.assert_allclose(results[: len(pos)], results[len(pos) :], atol=1e-6)
 
 
 def test_collision_limit_keeps_hand_out_of_torso(ik: IKModel, tasks: IKTasks) -> None:

@@ -214,14 +214,6 @@ def quat_to_mat(quat: np.ndarray) -> np.ndarray:
     ).transpose(2, 0, 1)
 
 
-def _targets(tasks: IKTasks) -> tuple[np.ndarray, np.ndarray]:
-    poses = [t.transform_target_to_world for t in tasks.wrists]
-    if any(p is None for p in poses):
-        raise mink.TargetNotSet("IK wrist targets")
-    wxyz_xyz = np.array([p.wxyz_xyz for p in poses if p is not None])
-    return wxyz_xyz[:, 4:], wxyz_xyz[:, :4]
-
-
 def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
     if len(idx) and np.all(np.diff(idx) == 1):
         return slice(int(idx[0]), int(idx[-1]) + 1)
@@ -329,6 +321,8 @@ def _frame_residual(
 
 
 _CROSS_A, _CROSS_B = [1, 2, 0], [2, 0, 1]
+#: solvers called directly (the rest through qpsolvers)
+_DIRECT_SOLVERS = frozenset({"daqp"})
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -440,8 +434,13 @@ def _qp_step(
     np.minimum(g * (qp.upper - q_arm), qp.step_dt, out=bupper[:n])
     np.maximum(g * (qp.lower - q_arm), -qp.step_dt, out=blower[:n])
     bupper[n:] = h
-    x, _, exitflag, _ = daqp.solve(H, c, G, bupper, blower, qp.sense[: n + k])
-    if exitflag <= 0 or not np.all(np.isfinite(x)):
+    if p.solver in _DIRECT_SOLVERS:  # daqp: simple bounds first, then the general rows
+        x, _, exitflag, _ = daqp.solve(H, c, G, bupper, blower, qp.sense[: n + k])
+        ok = exitflag > 0
+    else:
+        x = qpsolvers.solve_qp(H, c, G, h, lb=blower[:n], ub=bupper[:n], solver=p.solver)
+        ok = x is not None
+    if not ok or not np.all(np.isfinite(x)):
         raise mink.NoSolutionFound(p.solver)
     return np.asarray(x)
 
@@ -451,11 +450,9 @@ def arm_step(conf: mink.Configuration, ik: IKModel, tasks: IKTasks, p: IKParams)
 
     The QP that mink.build_ik assembles from tasks.objective and tasks.limits, restricted
     to the 14 arm columns (the legs and waist are held: their displacement is zero), built
-    directly in that space and solved with daqp: joint and velocity limits as its simple
-    bounds, collision rows as general inequalities.
+    directly in that space: joint and velocity limits as simple bounds, collision rows as
+    general inequalities; daqp is called directly, other solvers through qpsolvers.
     """
-    if p.solver != "daqp":
-        return arm_velocity_mink(conf, ik, tasks, p)[tasks.qp.dof] * p.dt
     H, c, _, _ = _objective(conf, ik, tasks)
     return _qp_step(conf, ik, tasks, p, H, c)
 
@@ -472,26 +469,6 @@ def arm_velocity(conf: mink.Configuration, ik: IKModel, tasks: IKTasks, p: IKPar
     return v
 
 
-def arm_velocity_mink(
-    conf: mink.Configuration, ik: IKModel, tasks: IKTasks, p: IKParams
-) -> np.ndarray:
-    """`arm_velocity` through mink.build_ik (the full QP, then the arm columns): the
-    reference the fast path is tested against, and the path for solvers other than daqp."""
-    problem = mink.build_ik(conf, tasks.objective, p.dt, damping=1e-9, limits=tasks.limits)
-    a = ik.arm_dof
-    H, c = problem.P[np.ix_(a, a)], problem.q[a]
-    G, h = problem.G, problem.h
-    if G is not None and h is not None:
-        keep = np.any(G[:, a] != 0.0, axis=1)
-        G, h = G[keep][:, a], h[keep]
-    x = qpsolvers.solve_qp(H, c, G, h, solver=p.solver)
-    if x is None or not np.all(np.isfinite(x)):
-        raise mink.NoSolutionFound(p.solver)
-    v = np.zeros(ik.model.nv)
-    v[a] = x / p.dt
-    return v
-
-
 def solve(conf: mink.Configuration, ik: IKModel, tasks: IKTasks, p: IKParams) -> IKResult:
     """Run up to p.max_iters differential-IK steps from conf's current configuration.
 
@@ -501,18 +478,11 @@ def solve(conf: mink.Configuration, ik: IKModel, tasks: IKTasks, p: IKParams) ->
     qpos = tasks.qp.qpos_cols
     iters = 0
     while True:
-        if p.solver == "daqp":
-            H, c, pe, re = _objective(conf, ik, tasks)  # errors come with the objective
-        else:
-            pe, re = wrist_errors(conf, ik, *_targets(tasks))
+        H, c, pe, re = _objective(conf, ik, tasks)  # the errors come with the objective
         converged = bool(pe.max() <= p.pos_tol and re.max() <= p.rot_tol)
         if converged or iters >= p.max_iters:
             break
-        if p.solver == "daqp":
-            dq = _qp_step(conf, ik, tasks, p, H, c)
-        else:
-            dq = arm_velocity_mink(conf, ik, tasks, p)[tasks.qp.dof] * p.dt
-        conf.data.qpos[qpos] += dq  # hinge joints: mj_integratePos is q + dq
+        conf.data.qpos[qpos] += _qp_step(conf, ik, tasks, p, H, c)  # hinges: q + dq
         conf.update()
         iters += 1
     q_arm = conf.q[ik.body_qpos[robot.UPPER]].copy()
