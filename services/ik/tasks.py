@@ -179,7 +179,7 @@ def make_tasks(ik: IKModel, p: IKParams) -> IKTasks:
         damping=mink.DampingTask(m, cost=p.damping_cost),
         limits=limits,
         constraints=[freeze],
-        qp=ArmQP(ik, limits, p.dt),
+        qp=ArmQP(ik, limits),
     )
 
 
@@ -228,7 +228,7 @@ class ArmQP:
     move each body (the point Jacobians are assembled from joint axes, vectorised over pairs).
     """
 
-    def __init__(self, ik: IKModel, limits: list[mink.Limit], dt: float) -> None:
+    def __init__(self, ik: IKModel, limits: list[mink.Limit]) -> None:
         m = ik.model
         self.dof = ik.arm_dof.copy()
         self.qpos = m.jnt_qposadr[m.dof_jntid[self.dof]].copy()
@@ -278,7 +278,6 @@ class ArmQP:
         self.pair_bound_sq = bound * bound
         self.g1, self.g2 = self.pair_g1.tolist(), self.pair_g2.tolist()
         # scratch
-        self.step_dt = self.step_max * dt
         self.jac = np.zeros((6, m.nv))
         self.fromto_buf = np.zeros((len(pairs), 6))
         self.dist_buf = np.zeros(len(pairs))
@@ -431,8 +430,9 @@ def _qp_step(
     n, k = len(qp.dof), len(h)
     bupper, blower = qp.bupper[: n + k], qp.blower[: n + k]
     g = qp.limit_gain
-    np.minimum(g * (qp.upper - q_arm), qp.step_dt, out=bupper[:n])
-    np.maximum(g * (qp.lower - q_arm), -qp.step_dt, out=blower[:n])
+    step = qp.step_max * p.dt  # mink's VelocityLimit: |dq| <= v_max dt
+    np.minimum(g * (qp.upper - q_arm), step, out=bupper[:n])
+    np.maximum(g * (qp.lower - q_arm), -step, out=blower[:n])
     bupper[n:] = h
     if p.solver in _DIRECT_SOLVERS:  # daqp: simple bounds first, then the general rows
         x, _, exitflag, _ = daqp.solve(H, c, G, bupper, blower, qp.sense[: n + k])
