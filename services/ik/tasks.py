@@ -10,8 +10,13 @@
 Tasks: one frame task per wrist (position + orientation), a posture task towards the nominal
 arm pose, a damping task. Limits: joint position limits, joint velocity limits and collision
 avoidance of hands/forearms against pelvis, torso and thighs and against the other arm. The
-legs and waist are held exactly (mink DofFreezingTask as an equality constraint): the solver
-moves only the 14 arm dofs.
+legs and waist are held exactly: the solver moves only the 14 arm dofs.
+
+The task set is mink's (tasks.objective, tasks.limits, tasks.constraints: mink.solve_ik with
+them is the reference). Each iteration builds the same QP directly on the 14 arm columns
+(`arm_step`: the frozen dofs' displacement is zero, so their columns drop out; the
+DofFreezingTask is then implied) and solves it with daqp, joint and velocity limits as
+simple bounds; the wrist errors come with the objective.
 """
 
 from __future__ import annotations
@@ -106,7 +111,9 @@ class ActiveCollisionLimit(mink.CollisionAvoidanceLimit):
 
 
 class IKTasks(NamedTuple):
-    """The task set: built once, only targets change afterwards."""
+    """The task set: built once, only targets change afterwards (`qp` reads the weights,
+    limits and collision pairs from the mink objects at make_tasks; targets and task costs
+    and gains are read at every solve)."""
 
     wrists: tuple[mink.FrameTask, mink.FrameTask]  # left, right
     posture: mink.PostureTask
