@@ -2,7 +2,9 @@
 
 For each payload size the pinger sends, the echo process answers, and the round trip
 is timed. Raw: bytes through a plain zenoh publisher on the same session (same config,
-congestion control BLOCK like the bus), the receiver does `np.frombuffer`. HTD: the
+congestion control BLOCK like the bus), the receiver does `np.frombuffer`. The raw payload
+is the HTD message's field bytes (random data): a zero-filled `bytes(n)` is backed by the
+kernel's shared zero page, always in cache, and made raw look ~10 % faster at 900 KB. HTD: the
 project's message types through `Publisher`/`Subscriber`, done the way raw does it:
 the pinger fills a loaned message once (`Publisher.loan`: the fields live in the send
 buffer, each put writes only the header), the echo decodes (header checks, read-only
@@ -169,7 +171,7 @@ def _ping(cfg: BusConfig, round_trips: int, warmup: int) -> dict[str, Any]:
             loaned = pub.loan(msg.dims())
             for name, arr in msg.arrays().items():
                 loaned.arrays()[name][...] = arr
-            payload = bytes(size)
+            payload = msg.encode()[-size:]  # the same bytes htd sends, not zero pages
             time.sleep(0.2)
             _raw_block(raw_pub, raw_sub, payload, warmup)
             _htd_block(pub, sub, loaned, warmup)
