@@ -250,7 +250,7 @@ def test_the_service_chunk_equals_the_model_on_the_dataset_sample(tmp_path: Path
     from training.config import TrainConfig
     from training.dataset import ChunkDataset
     from training.episodes import load_episode
-    from training.models import load_checkpoint
+    from training.models import Actor, load_checkpoint
     from training.processor import unnormalize_actions
     from training.synthetic import write_synthetic_dataset
     from training.train import train
@@ -280,8 +280,13 @@ def test_the_service_chunk_equals_the_model_on_the_dataset_sample(tmp_path: Path
             out = rig.tick(t_ns // STEP_NS)
             got = np.asarray(out["policy/chunk"][0].actions)
             sample = {k: v[None] for k, v in ds[t].items() if k in model.input_keys}
-            want = unnormalize_actions(model.act(sample), extra["stats"])
+            # the deployment path (TorchScript, bf16 backbone) on the training sample: the
+            # same bits; and within its tolerance of the eager float32 model
+            want = unnormalize_actions(Actor(model)(sample), extra["stats"])
             flat = torch.cat([want[k][0] for k in mcfg.action_dims], dim=1).numpy()
             assert np.array_equal(got, flat), t
+            eager = unnormalize_actions(model.act(sample), extra["stats"])
+            for k in mcfg.action_dims:
+                torch.testing.assert_close(want[k], eager[k], rtol=0.05, atol=0.02)
     finally:
         rig.close()

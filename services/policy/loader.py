@@ -26,7 +26,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -35,7 +35,7 @@ import torch
 from safetensors.torch import load_file
 
 from common.wire import Message
-from training.models import HTD, ModelConfig, load_checkpoint
+from training.models import HTD, Actor, ModelConfig, load_checkpoint
 from training.models.checkpoint import CONFIG_FILE, FORMAT, WEIGHTS_FILE
 from training.models.config import ACT_KEYS, FUTURE_FORCE, OBS_HAND_FORCE
 from training.processor import Stats, build_observation, model_spec, unnormalize_actions
@@ -62,6 +62,11 @@ class Policy:
     path: str  # the resolved checkpoint folder
     sha256: str  # of model.safetensors
     step: int  # training step (-1 if the checkpoint does not say)
+    #: the deployment fast path over a snapshot of `model` (training.models.infer)
+    actor: Actor = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "actor", Actor(self.model))
 
     @property
     def action_keys(self) -> tuple[str, ...]:
@@ -78,7 +83,7 @@ class Policy:
         if dream and self.config.dream_force:
             pred, _, _ = self.model(batch)  # runs the dream heads too
         else:
-            pred = self.model.act(batch)
+            pred = self.actor(batch)
         acts = unnormalize_actions(pred, self.stats)
         out = {k: v[0].float().numpy() for k, v in acts.items()}
         forces = None

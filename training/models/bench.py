@@ -43,19 +43,25 @@ def example_batch(model: HTD, batch: int = 2, pad_last: int = 0) -> dict[str, to
 
 def bench_inference(
     preset_name: str,
-    image_hw: tuple[int, int] = (64, 80),
+    image_hw: tuple[int, int] = (60, 80),
     iters: int = 100,
     *,
-    threads: int = 2,
+    threads: int = 1,
     warmup: int = 10,
+    fast: bool = True,
+    backbone_bf16: bool | None = None,
     compile: bool = False,
     **overrides: Any,
 ) -> dict[str, float]:
-    """p50/p99 of model.act (ms) at batch 1 on CPU, and the parameter count (millions).
+    """p50/p99 of one batch-1 inference (ms) on CPU, and the parameter count (millions).
 
-    compile=True times torch.compile(model.action_chunks) instead (its first call compiles,
-    ~80 s on 2 cores, and needs a C++ compiler).
+    fast=True times the deployment path, `infer.Actor` (what the policy service runs:
+    TorchScript, bf16 backbone where the CPU has it, or as `backbone_bf16` says);
+    fast=False times eager `model.act`. compile=True times torch.compile(model.action_chunks)
+    instead (its first call compiles, ~70 s on 2 cores, and needs a C++ compiler).
     """
+    from .infer import Actor
+
     cfg = preset(preset_name, image_hw=tuple(image_hw), **overrides)
     prev = torch.get_num_threads()
     torch.set_num_threads(threads)
@@ -63,7 +69,11 @@ def bench_inference(
         torch.manual_seed(0)
         model = HTD(cfg).eval()
         obs = example_obs(model)
-        step = torch.compile(model.action_chunks) if compile else model.act
+        step: Any = model.act
+        if compile:
+            step = torch.compile(model.action_chunks)
+        elif fast:
+            step = Actor(model, backbone_bf16=backbone_bf16)
         times = []
         with torch.inference_mode():
             for i in range(warmup + iters):

@@ -63,7 +63,7 @@ class ModelConfig:
     dream_tactile: str = "latent"  # future tactile: EMA-teacher latents, raw taxels or none
     # --- inputs ---
     cameras: tuple[str, ...] = CAMERAS
-    image_hw: tuple[int, int] = (64, 80)
+    image_hw: tuple[int, int] = (60, 80)  # half the sim's 120x160 cameras, same 4:3 aspect
     backbone_stages: int = 2  # ResNet-18 residual stages kept: 2 = cut after layer2 (stride 8)
     backbone_norm: str = "group"  # GroupNorm(8) from scratch; "frozen_bn" for ImageNet weights
     backbone_weights: str | None = None  # local ResNet-18 state dict; nothing is downloaded
@@ -196,7 +196,7 @@ def _matches(value: Any, hint: Any) -> bool:
 _PRESETS: Final[dict[str, dict[str, Any]]] = {
     # Decoder-only ACT (no CVAE), as the paper's baselines: ResNet feature-map tokens and one
     # linear token per state stream, H action queries, one linear head to all action dims.
-    # ResNet-18 cut after layer3: 4x5 cells per camera at 64x80 (after layer2 it would be
+    # ResNet-18 cut after layer3: 4x5 cells per camera at 60x80 (after layer2 it would be
     # 8x10, and 4 x 80 flat tokens double ACT's latency; see docs/models.md).
     "act": dict(
         trunk="decoder_only",

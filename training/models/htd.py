@@ -8,8 +8,6 @@ One class covers HTD, its ablations and the decoder-only ACT baselines (config.p
 
 from __future__ import annotations
 
-from typing import Any
-
 import torch
 from torch import Tensor, nn
 
@@ -24,7 +22,7 @@ from .config import (
     ModelConfig,
 )
 from .ema import ema_update_, make_teacher
-from .layers import Queries, Readout
+from .layers import DecoderLayer, EncoderLayer, Queries, Readout, Stack
 from .losses import total_loss
 from .tokenizers import ObsTokenizer
 
@@ -41,18 +39,13 @@ class Trunk(nn.Module):
         super().__init__()
         d, heads, ffn, p = cfg.d_model, cfg.n_heads, cfg.d_ffn, cfg.dropout
         self.queries = Queries(n_queries, d)
-        kw: dict[str, Any] = dict(activation="gelu", batch_first=True, norm_first=True)
-        layer = nn.TransformerEncoderLayer(d, heads, ffn, p, **kw)
-        n_stack = (
-            cfg.enc_layers if cfg.trunk == "encoder_decoder" else cfg.enc_layers + cfg.dec_layers
-        )
-        self.encoder = nn.TransformerEncoder(
-            layer, n_stack, norm=nn.LayerNorm(d), enable_nested_tensor=False
-        )
-        self.decoder: nn.TransformerDecoder | None = None
+        n_stack = cfg.enc_layers
+        if cfg.trunk == "decoder_only":
+            n_stack += cfg.dec_layers
+        self.encoder = Stack([EncoderLayer(d, heads, ffn, p) for _ in range(n_stack)], d)
+        self.decoder: Stack | None = None
         if cfg.trunk == "encoder_decoder":
-            dec_layer = nn.TransformerDecoderLayer(d, heads, ffn, p, **kw)
-            self.decoder = nn.TransformerDecoder(dec_layer, cfg.dec_layers, norm=nn.LayerNorm(d))
+            self.decoder = Stack([DecoderLayer(d, heads, ffn, p) for _ in range(cfg.dec_layers)], d)
 
     def forward(self, tokens: Tensor) -> Tensor:
         q = self.queries(tokens.shape[0])  # (B, Q, d)

@@ -53,7 +53,13 @@ class ImageBackbone(nn.Module):
         self.to(memory_format=torch.channels_last)  # ~1.5x faster convolutions on CPU
 
     def forward(self, x: Tensor) -> Tensor:
-        x = ((x - self.mean) / self.std).contiguous(memory_format=torch.channels_last)
+        return self.features(self.normalize(x))  # (N, C, H/2^(stages+1), W/2^(stages+1))
+
+    def normalize(self, x: Tensor) -> Tensor:
+        """Images in [0, 1] -> ImageNet-normalized, channels-last."""
+        return ((x - self.mean) / self.std).contiguous(memory_format=torch.channels_last)
+
+    def features(self, x: Tensor) -> Tensor:
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))  # (N, 64, H/4, W/4)
         for name in self.stage_names:
             x = getattr(self, name)(x)
