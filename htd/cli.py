@@ -117,10 +117,6 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     if args.what not in BENCHES:
         raise ConfigError(f"bench: unknown benchmark {args.what!r}; valid: {', '.join(BENCHES)}")
-    if args.what == "train":
-        from training.bench import bench_main
-
-        return int(bench_main(args.json) or 0)
     mod = importlib.import_module(BENCHES[args.what])
     rest = list(args.rest)
     if args.json and "--json" not in rest:

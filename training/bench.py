@@ -2,14 +2,20 @@
 
 On a small synthetic dataset written here (4 episodes of 3 s at the sim's rates, 60x80
 cameras), each model runs the real training loop (`training.train.train`: MCAP cache,
-DataLoader with 1 worker, AdamW, EMA) at its default configuration, batch 8, for 10 steps;
-the first logged window (2 steps: start-up) is dropped. Then `bench_inference` times
-`model.act` at batch 1. Prints ONE JSON object whose "models" list has one entry per model:
-{"model", "params_m", "samples_per_s", "data_wait_frac", "infer_ms_p50", "infer_ms_p99"}.
+DataLoader with 1 worker, AdamW, EMA) at its default configuration, batch 8, for 10 steps
+on `HTD_BENCH_THREADS` (1) threads; the first logged window (2 steps: start-up) is dropped.
+Then `bench_inference` times the deployment path (`training.models.Actor`, what the policy
+service runs) at batch 1, all cameras at the default resolution, dream heads off, on
+`HTD_BENCH_INFER_THREADS` (1, the policy service's default) threads.
+
+`htd bench train --json` prints ONE JSON object whose "models" list has one entry per
+model: {"model", "params_m", "samples_per_s", "data_wait_frac", "infer_ms_p50",
+"infer_ms_p99"}; the object also records the threads, batch, timed steps and wall time.
 """
 
 from __future__ import annotations
 
+import argparse
 import json as json_mod
 import logging
 import os
@@ -26,7 +32,9 @@ MODELS = ("htd", "act")
 BATCH = 8
 STEPS = 10
 WINDOW = 2  # steps per logged window
-THREADS = int(os.environ.get("HTD_BENCH_THREADS", "2"))
+THREADS = int(os.environ.get("HTD_BENCH_THREADS", "1"))  # training (2 collapses under co-tenants)
+INFER_THREADS = int(os.environ.get("HTD_BENCH_INFER_THREADS", "1"))  # as the policy service
+INFER_ITERS = 200
 
 
 def bench_training(preset_name: str, data: Path, out: Path) -> dict[str, float]:
@@ -75,14 +83,17 @@ def run() -> dict[str, Any]:
         for name in MODELS:
             row: dict[str, Any] = {"model": name}
             row.update(bench_training(name, data, Path(tmp) / f"run-{name}"))
-            inf = bench_inference(name, iters=50, threads=THREADS)
+            inf = bench_inference(name, iters=INFER_ITERS, threads=INFER_THREADS)
             row["params_m"] = round(inf.pop("params_m"), 3)
             row.update(inf)
+            row = {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}
             results.append(row)
     return {
         "bench": "train",
         "device": "cpu",
         "threads": THREADS,
+        "infer_threads": INFER_THREADS,
+        "infer_iters": INFER_ITERS,
         "batch_size": BATCH,
         "timed_steps": STEPS - WINDOW,
         "models": results,
@@ -91,7 +102,7 @@ def run() -> dict[str, Any]:
 
 
 def bench_main(json: bool) -> int:
-    """Entry point of `htd bench train [--json]`."""
+    """Runs the benchmark; prints one JSON object (json=True) or one line per model."""
     logging.getLogger("htd.train").setLevel(logging.WARNING)
     logging.getLogger("training.episodes").setLevel(logging.WARNING)
     prev = torch.get_num_threads()
@@ -106,8 +117,22 @@ def bench_main(json: bool) -> int:
             print(
                 f"{r['model']:>5}: {r['params_m']:.2f} M params, "
                 f"{r['samples_per_s']:.1f} samples/s (batch {BATCH}), "
-                f"data wait {100 * r['data_wait_frac']:.1f}%, act p50 {r['infer_ms_p50']:.1f} ms "
-                f"p99 {r['infer_ms_p99']:.1f} ms"
+                f"data wait {100 * r['data_wait_frac']:.1f}%, infer p50 "
+                f"{r['infer_ms_p50']:.1f} ms p99 {r['infer_ms_p99']:.1f} ms"
             )
-        print(f"({result['threads']} threads, {result['wall_s']} s)")
+        print(
+            f"({result['threads']} training threads, {result['infer_threads']} inference "
+            f"thread(s), {result['wall_s']} s)"
+        )
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of `htd bench train [--json]`."""
+    ap = argparse.ArgumentParser(prog="htd bench train")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    return bench_main(ap.parse_args(argv).json)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
