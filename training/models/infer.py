@@ -6,6 +6,9 @@ docs/models.md ("Latency"):
 - **Snapshot.** The actor holds a deep copy of the model in eval mode, without dream
   experts and teacher (they never run at inference). Later changes to `model` do not reach
   it: build a new Actor after loading new weights.
+- **Constant queries folded.** What depends only on learned queries (the LayerNorm and
+  query projection of every slot tokenizer and readout, the first decoder layer's
+  self-attention over the trunk's queries) is computed once, at build time.
 - **bf16 backbone** (`backbone_bf16`, default: where the CPU has native bf16, AMX or
   AVX512-BF16). The ResNet convolutions run in bfloat16, channels-last (~1.7x faster on
   this CPU). The ImageNet normalization before and everything after the backbone stay
@@ -38,7 +41,8 @@ from torch import Tensor, nn
 
 from .bench import example_obs
 from .htd import HTD
-from .tokenizers import ImageBackbone
+from .layers import CrossAttention, DecoderLayer, Readout
+from .tokenizers import ImageBackbone, SlotTokenizer
 
 log = logging.getLogger("htd.models")
 
@@ -92,6 +96,66 @@ class Bf16Backbone(nn.Module):
         return self.net.features(self.net.normalize(x).to(torch.bfloat16)).float()
 
 
+class _ConstQueryCrossAttention(nn.Module):
+    """A CrossAttention block whose queries are learned constants (slot tokenizers and
+    readouts): their LayerNorm and query projection are computed once."""
+
+    q: Tensor
+    qh: Tensor
+
+    def __init__(self, block: CrossAttention, queries: Tensor) -> None:
+        super().__init__()
+        self.block = block
+        q = queries.detach()[None]  # (1, n, d)
+        self.register_buffer("q", q.clone())
+        self.register_buffer("qh", block.attn.project_q(block.ln_q(q)).detach().clone())
+
+    def forward(self, q: Tensor, kv: Tensor) -> Tensor:  # q: the same constant queries
+        b = self.block
+        qh = self.qh.expand(kv.shape[0], -1, -1, -1)
+        x = self.q + b.attn.attend(qh, b.ln_kv(kv))  # (B, n, d)
+        return x + b.ffn(b.ln_ffn(x))
+
+
+class _ConstQueryDecoderLayer(nn.Module):
+    """The first decoder layer, whose input is the trunk's learned queries: its
+    self-attention block and its cross-attention query projection are computed once."""
+
+    x: Tensor
+    qh: Tensor
+
+    def __init__(self, layer: DecoderLayer, queries: Tensor) -> None:
+        super().__init__()
+        self.layer = layer
+        q = queries.detach()[None]  # (1, Q, d)
+        x = q + layer.self_attn(layer.norm1(q))
+        self.register_buffer("x", x.detach().clone())
+        self.register_buffer("qh", layer.multihead_attn.project_q(layer.norm2(x)).detach().clone())
+
+    def forward(self, x: Tensor, memory: Tensor) -> Tensor:  # x: the same constant queries
+        la = self.layer
+        qh = self.qh.expand(memory.shape[0], -1, -1, -1)
+        x = self.x + la.multihead_attn.attend(qh, memory)  # (B, Q, d)
+        return x + la.linear2(F.gelu(la.linear1(la.norm3(x))))
+
+
+@torch.no_grad()
+def fold_constant_queries(model: HTD) -> None:
+    """In place, for an eval-mode model that will not be trained again: precompute what
+    depends only on learned queries (see the two classes above)."""
+    assert not model.training
+    for mod in list(model.modules()):
+        if isinstance(mod, SlotTokenizer):
+            mod.block = _ConstQueryCrossAttention(mod.block, mod.slots.weight)  # type: ignore[assignment]
+        elif isinstance(mod, Readout):
+            mod.block = _ConstQueryCrossAttention(mod.block, mod.queries.weight)  # type: ignore[assignment]
+    dec = model.trunk.decoder
+    if dec is not None:
+        first = dec.layers[0]
+        assert isinstance(first, DecoderLayer)
+        dec.layers[0] = _ConstQueryDecoderLayer(first, model.trunk.queries.weight)
+
+
 class _Positional(nn.Module):
     """action_chunks with positional tensor inputs and a tuple output (what trace takes)."""
 
@@ -125,6 +189,7 @@ class Actor:
         on_cpu = all(p.device.type == "cpu" for p in snap.parameters())
         if not on_cpu:  # the choices below were measured on CPU only
             backbone_bf16, jit = False, False
+        fold_constant_queries(snap)
         self.backbone_bf16 = bf16_native() if backbone_bf16 is None else backbone_bf16
         if self.backbone_bf16:
             snap.tokenizer.backbone = Bf16Backbone(snap.tokenizer.backbone)  # type: ignore[assignment]

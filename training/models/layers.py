@@ -51,17 +51,31 @@ class Attention(nn.Module):
         B, L, d = q.shape
         h = self.n_heads
         w, b = self.in_proj_weight, self.in_proj_bias
-        if kv is None:
-            qkv = F.linear(q, w, b).view(B, L, 3, h, d // h).permute(2, 0, 3, 1, 4)
-            qh, k, v = qkv.unbind(0)  # each (B, h, L, d/h)
-        else:
-            S = kv.shape[1]
-            qh = F.linear(q, w[:d], b[:d]).view(B, L, h, d // h).transpose(1, 2)
-            kvh = F.linear(kv, w[d:], b[d:]).view(B, S, 2, h, d // h).permute(2, 0, 3, 1, 4)
-            k, v = kvh.unbind(0)  # each (B, h, S, d/h)
+        if kv is not None:
+            return self.attend(self.project_q(q), kv)
+        qkv = F.linear(q, w, b).view(B, L, 3, h, d // h).permute(2, 0, 3, 1, 4)
+        qh, k, v = qkv.unbind(0)  # each (B, h, L, d/h)
+        return self._sdpa(qh, k, v)
+
+    def project_q(self, q: Tensor) -> Tensor:
+        """(B, L, d) queries -> (B, h, L, d/h) projected heads."""
+        B, L, d = q.shape
+        w, b = self.in_proj_weight[:d], self.in_proj_bias[:d]
+        return F.linear(q, w, b).view(B, L, self.n_heads, d // self.n_heads).transpose(1, 2)
+
+    def attend(self, qh: Tensor, kv: Tensor) -> Tensor:
+        """Projected query heads (B, h, L, d/h) read the tokens kv (B, S, d): (B, L, d)."""
+        B, S, d = kv.shape
+        w, b = self.in_proj_weight[d:], self.in_proj_bias[d:]
+        kvh = F.linear(kv, w, b).view(B, S, 2, self.n_heads, d // self.n_heads)
+        k, v = kvh.permute(2, 0, 3, 1, 4).unbind(0)  # each (B, h, S, d/h)
+        return self._sdpa(qh, k, v)
+
+    def _sdpa(self, qh: Tensor, k: Tensor, v: Tensor) -> Tensor:
         p = self.dropout if self.training else 0.0
         o = F.scaled_dot_product_attention(qh, k, v, dropout_p=p)  # (B, h, L, d/h)
-        return self.out_proj(o.transpose(1, 2).reshape(B, L, d))  # (B, L, d)
+        B, h, L, dh = o.shape
+        return self.out_proj(o.transpose(1, 2).reshape(B, L, h * dh))  # (B, L, d)
 
 
 class EncoderLayer(nn.Module):
