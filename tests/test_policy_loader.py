@@ -219,3 +219,16 @@ def test_a_spare_model_of_the_same_config_is_loaded_into(good: Path, tmp_path: P
     other = preset("htd", **{**tiny_model(), "d_ffn": 32})
     q = read_checkpoint(random_checkpoint(tmp_path / "o", other), 30.0, spare)
     assert q.model is not spare and q.config == other  # another architecture: built anew
+
+
+def test_the_committed_tiny_checkpoint_loads_and_acts_with_this_code() -> None:
+    """training/checkpoints/insert_t_tiny (trained on recorded insert_t episodes) must keep
+    loading strictly, matching the observation/action spec, and give finite actions."""
+    path = Path(__file__).parents[1] / "training" / "checkpoints" / "insert_t_tiny"
+    policy = read_checkpoint(path, 30.0)
+    assert policy.step > 0 and len(policy.sha256) == 64
+    obs = observation_messages((72, 96))  # as collected: 96x72 cameras, resized by the model
+    dry_run(policy, obs)
+    acts, _ = policy.infer(obs)
+    assert set(acts) == set(policy.action_keys)
+    assert all(a.shape[0] == policy.config.horizon for a in acts.values())
