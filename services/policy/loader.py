@@ -22,6 +22,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import queue
 import threading
 import time
@@ -251,6 +252,7 @@ class BackgroundLoader:
         watch_dir: str = "",
         watch_period_s: float = 1.0,
         dry_run_timeout_s: float = 10.0,
+        nice: int = 10,
     ) -> None:
         self.rate_hz = rate_hz
         self.observe = observe
@@ -264,6 +266,7 @@ class BackgroundLoader:
         self._spare: HTD | None = None  # a model instance to load into (see read_checkpoint)
         self._spare_lock = threading.Lock()
         self.seen: set[tuple[str, int, int]] = set()  # watched candidates already tried
+        self.nice = nice
         self._thread = threading.Thread(target=self._run, name="policy-loader", daemon=True)
 
     def start(self, skip: str | None = None) -> None:
@@ -293,6 +296,7 @@ class BackgroundLoader:
             return None
 
     def _run(self) -> None:
+        _lower_thread_priority(self.nice)
         while True:
             try:
                 path = self.requests.get(timeout=self.watch_period_s)
@@ -352,6 +356,18 @@ class BackgroundLoader:
                 )
             time.sleep(0.02)
         return latest
+
+
+def _lower_thread_priority(nice: int) -> None:
+    """Give the calling thread a lower CPU priority (Linux: a nice value per thread), so
+    that building and validating a checkpoint takes CPU only when the ticks do not."""
+    if nice <= 0 or not hasattr(os, "setpriority"):
+        return
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+    except OSError as e:  # not permitted, or not Linux semantics: run at the same priority
+        log.warning("policy loader: could not lower its priority: %s", e)
 
 
 def watch_key(path: Path) -> tuple[str, int, int] | None:
