@@ -43,6 +43,9 @@ class ModelConfig:
     substeps: physics steps per 5 ms control-visible step (timestep = 0.005 / substeps).
     visual_keep: fraction of visual mesh faces kept by decimation (1.0 = full meshes).
     tactile: add the 2 x 17 tactile sensors.
+    noslip_iterations / noslip_tolerance: MuJoCo's post-solver no-slip pass (spec.option);
+    without it the soft contacts let a pinched object creep and swing in the grasp
+    (docs/sim.md, Contacts). 0 turns it off.
     """
 
     fixed_base: bool = False
@@ -54,6 +57,8 @@ class ModelConfig:
     head_fovy: float = 70.0  # [deg]
     wrist_fovy: float = 90.0  # [deg]
     stereo_baseline: float = 0.06  # [m]
+    noslip_iterations: int = 5
+    noslip_tolerance: float = 1e-6
 
     def __post_init__(self) -> None:
         if self.substeps < 1:
@@ -62,6 +67,8 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.visual_keep must be in (0, 1], got {self.visual_keep}")
         if not 0.3 < self.fixed_base_height < 1.5:
             raise ValueError("ModelConfig.fixed_base_height must be in (0.3, 1.5) m")
+        if self.noslip_iterations < 0 or self.noslip_tolerance <= 0:
+            raise ValueError("ModelConfig.noslip_iterations must be >= 0, noslip_tolerance > 0")
 
 
 def _strip_stock(spec: mujoco.MjSpec, cfg: ModelConfig) -> None:
@@ -143,6 +150,8 @@ def build_spec(cfg: ModelConfig, task: SceneTask | None = None) -> mujoco.MjSpec
     """The uncompiled spec (see build_model)."""
     spec = mujoco.MjSpec.from_file(str(meshes.g1_xml()))
     spec.option.timestep = PHYSICS_DT / cfg.substeps
+    spec.option.noslip_iterations = cfg.noslip_iterations
+    spec.option.noslip_tolerance = cfg.noslip_tolerance
     _strip_stock(spec, cfg)
     meshes.decimate_visuals(spec, cfg.visual_keep)
     _set_body_actuators(spec)

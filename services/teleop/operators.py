@@ -97,8 +97,13 @@ class InsertTPlan:
     while the fingers close. Across the stem, not the bar: for block yaws in +-0.4 rad the
     stem lies roughly across the robot's forward direction, so the hand can grasp it with
     the fingers forward, the only direction the G1's arm reaches this far. The pinched
-    block pivots about the pinch line on lift and carry (up to ~1 rad of tilt), so placing
-    servoes the measured block pose (privileged state) over the slot: xy, yaw and height.
+    block pivots about the pinch line on the lift (~0.25 rad; the sim's no-slip pass keeps it
+    there, docs/sim.md), so placing servoes the measured block pose (privileged state) over
+    the slot: xy and height are integrated into the hand position, the full orientation error
+    (tilt up to `correct_tilt_max`, yaw up to `correct_yaw_max`) into a rotation of the hand
+    about the slot. It hovers with the block `clear_z` above its inserted height, then lowers
+    it at `descend_rate` only while it is within `align_xy` / `align_rot` of the slot (or
+    already in it, below `entered_z`), and lets go at the end of `lower`.
     """
 
     home: float = 1.0
@@ -128,9 +133,15 @@ class InsertTPlan:
     correct_gain: float = 3.0  # [1/s] integral correction of the block xy over the slot
     correct_max: float = 0.08  # [m]
     correct_yaw_max: float = 0.4  # [rad]
-    hover: float = 0.55  # fraction of `lower` spent hovering over the slot before going in
+    correct_tilt_max: float = 0.4  # [rad] 0: yaw only
+    hover: float = 0.35  # fraction of `lower` spent hovering over the slot before going in
     clear_z: float = 0.03  # block height over the slot while hovering [m]
     press: float = 0.004  # aim this far below the inserted height at the end [m]
+    descend_rate: float = 0.015  # >0: lower at this rate [m/s] only while aligned; 0: on a
+    # min-jerk schedule over the rest of `lower`
+    align_xy: float = 0.001  # [m]
+    align_rot: float = 0.03  # [rad]
+    entered_z: float = 0.017  # block height over the inserted pose below which it is in [m]
 
     @property
     def marks(self) -> np.ndarray:
@@ -164,7 +175,8 @@ class ScriptedInsertT:
         self._grasp: tuple[np.ndarray, Rotation] | None = None  # grasp target, at close
         self._lift_from: tuple[np.ndarray, Rotation] | None = None
         self._corr = np.zeros(3)
-        self._corr_yaw = 0.0
+        self._corr_rot = np.zeros(3)  # rotation vector [rad]
+        self._zg = self.plan.clear_z  # block height goal over the slot [m]
         self._t = 0.0
         self._t_prev = 0.0
         self.side = 0
@@ -281,8 +293,16 @@ class ScriptedInsertT:
             if self._corr[2] == 0.0:
                 self._corr[2] = p.above  # start from the carry's end pose
             if ph == "lower":
-                z_goal = p.clear_z * (1.0 - _min_jerk((s - p.hover) / (1.0 - p.hover)))
                 err = s_p - block[0]
+                e = (s_r * block[1].inv()).as_rotvec()
+                if p.descend_rate > 0:
+                    # go down only while aligned, or once the block is in the slot
+                    aligned = np.hypot(*err[:2]) < p.align_xy and np.linalg.norm(e) < p.align_rot
+                    if s >= p.hover and (aligned or -err[2] < p.entered_z):
+                        self._zg = max(0.0, self._zg - p.descend_rate * dt)
+                    z_goal = self._zg
+                else:
+                    z_goal = p.clear_z * (1.0 - _min_jerk((s - p.hover) / (1.0 - p.hover)))
                 err[2] += z_goal - p.press
                 k = p.correct_gain * dt
                 self._corr[:2] += k * err[:2]
@@ -290,12 +310,15 @@ class ScriptedInsertT:
                 if n > p.correct_max:
                     self._corr[:2] *= p.correct_max / n
                 self._corr[2] = float(np.clip(self._corr[2] + k * err[2], -0.05, 0.15))
-                dyaw = (_yaw_of(s_r.as_quat(scalar_first=True))
-                        - _yaw_of(block[1].as_quat(scalar_first=True)))  # fmt: skip
-                dyaw = (dyaw + np.pi) % (2 * np.pi) - np.pi
-                self._corr_yaw = float(np.clip(self._corr_yaw + k * dyaw,
-                                               -p.correct_yaw_max, p.correct_yaw_max))  # fmt: skip
-            rz = Rotation.from_euler("z", self._corr_yaw)
+                # the block's orientation error (tilt and yaw), robot frame, integrated into
+                # a rotation of the hand about the slot
+                rv = self._corr_rot + k * e
+                rv[2] = float(np.clip(rv[2], -p.correct_yaw_max, p.correct_yaw_max))
+                n = np.hypot(rv[0], rv[1])
+                if n > p.correct_tilt_max:
+                    rv[:2] *= p.correct_tilt_max / n
+                self._corr_rot = rv
+            rz = Rotation.from_rotvec(self._corr_rot)
             pos = s_p + rz.apply(over - up - s_p) + self._corr
             rot = rz * over_r
             if ph == "lower":
