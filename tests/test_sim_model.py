@@ -104,3 +104,12 @@ def test_fixed_base_pins_pelvis() -> None:
     assert not any(model.jnt_type == mujoco.mjtJoint.mjJNT_FREE)
     data = _settle(model, ix, 100, np.zeros(6))
     np.testing.assert_allclose(data.xpos[ix.pelvis_body], [0, 0, cfg.fixed_base_height])
+
+
+def test_noslip_pass_is_configured_on_the_model(built) -> None:
+    """The no-slip pass (held grasps, docs/sim.md) is on by default and configurable."""
+    assert built[0].opt.noslip_iterations == ModelConfig().noslip_iterations > 0
+    model, _ = build_model(ModelConfig(noslip_iterations=0, tactile=False))
+    assert model.opt.noslip_iterations == 0
+    with pytest.raises(ValueError, match="noslip"):
+        ModelConfig(noslip_iterations=-1)
