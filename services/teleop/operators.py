@@ -117,7 +117,7 @@ class InsertTPlan:
     retreat: float = 0.6
     above: float = 0.13  # pre-grasp / over-slot height above the final pose [m]
     lift_height: float = 0.09  # [m]
-    grip: tuple[float, float, float] = (0.134, 0.04, 0.027)  # stem centre in H [m]
+    grip: tuple[float, float, float] = (0.134, 0.04, 0.022)  # stem centre in H [m]
     tilt: float = 0.15  # fingers pitched down from horizontal [rad]
     stem_centre: tuple[float, float] = (0.0, -0.016)  # in the block frame [m]
     yaw_offset: float = 0.5  # fingers turned this far from the block's x (towards the
@@ -126,13 +126,15 @@ class InsertTPlan:
     torso_pitch: float = 0.5  # lean forward while working [rad]
     torso_height: float = 0.80  # stand tall: the arm reaches farther [m]
     torso_yaw_place: float = 0.8  # turn towards the slot while carrying [rad]
+    torso_yaw_grasp: float = 0.5  # turn away from the hand's side while grasping: its
+    # shoulder comes forward, over the far blocks [rad]
     close_level: float = 1.0  # how far towards the fist the hand closes, 0..1
     close_pose: str = "grip"  # the keypoint pose closed towards with `preshape`
     preshape: float = 0.45  # >0: descend with the hand this far towards `close_pose`
     # (index hooked down beside the stem); 0: the thumb-only pre-shape, then the fist
     correct_gain: float = 3.0  # [1/s] integral correction of the block xy over the slot
     correct_max: float = 0.08  # [m]
-    correct_yaw_max: float = 0.4  # [rad]
+    correct_yaw_max: float = 0.8  # [rad]
     correct_tilt_max: float = 0.4  # [rad] 0: yaw only
     hover: float = 0.35  # fraction of `lower` spent hovering over the slot before going in
     clear_z: float = 0.03  # block height over the slot while hovering [m]
@@ -245,6 +247,7 @@ class ScriptedInsertT:
         home_r = Rotation.from_quat(home_q, scalar_first=True)
         up = np.array([0.0, 0.0, p.above])
         yaw_place = p.torso_yaw_place * (-1.0 if self.side == 0 else 1.0)
+        yaw_grasp = p.torso_yaw_grasp * (-1.0 if self.side == 0 else 1.0)
         ph = self.phase_at(t)
         if ph in ("home", "reach", "descend") or self._grasp is None:
             g_p, g_r = self.grasp_pose(*block)
@@ -256,15 +259,15 @@ class ScriptedInsertT:
                 from scipy.spatial.transform import Slerp
 
                 r = Slerp([0.0, 1.0], rot)(s)
-                return home_p + s * (g_p + up - home_p), r, 0.0, 0.0
+                return home_p + s * (g_p + up - home_p), r, 0.0, s * yaw_grasp
             if ph == "descend":
                 s = _min_jerk((t - mk[1]) / p.descend)
                 # pre-shape: the thumb rotates under the palm (behind the stem) on the way down
-                return g_p + (1 - s) * up, g_r, -s, 0.0
+                return g_p + (1 - s) * up, g_r, -s, yaw_grasp
             self._grasp = (g_p, g_r)
         g_p, g_r = self._grasp
         if ph == "close":
-            return g_p, g_r, _min_jerk((t - mk[2]) / (0.8 * p.close)), 0.0
+            return g_p, g_r, _min_jerk((t - mk[2]) / (0.8 * p.close)), yaw_grasp
         if self._grip is None:
             # the hand target in the block frame, as the block is held now
             b_p, b_r = block
@@ -276,7 +279,7 @@ class ScriptedInsertT:
         over_r = s_r * rel_r
         if ph == "lift":
             s = _min_jerk((t - mk[3]) / p.lift)
-            return g_p + s * (lifted - g_p), g_r, 1.0, 0.0
+            return g_p + s * (lifted - g_p), g_r, 1.0, yaw_grasp
         if ph == "carry":
             s = _min_jerk((t - mk[4]) / p.carry)
             from scipy.spatial.transform import Slerp
@@ -284,7 +287,7 @@ class ScriptedInsertT:
             r = Slerp([0.0, 1.0], Rotation.concatenate([g_r, over_r]))(s)
             via = lifted + s * (over - lifted)
             via[2] = max(via[2], lifted[2] + 0.04 * np.sin(np.pi * s))
-            return via, r, 1.0, s * yaw_place
+            return via, r, 1.0, yaw_grasp + s * (yaw_place - yaw_grasp)
         if ph in ("lower", "release", "retreat"):
             # servo the measured block pose (privileged state) onto the slot: hover with its
             # bottom `clear_z` above the slot, then lower it in; xy, yaw and height errors are
