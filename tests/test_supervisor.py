@@ -61,6 +61,7 @@ def test_order_restart_and_clean_stop(tmp_path, rendezvous, procs) -> None:
         lambda: (
             (r := _ps(rendezvous))
             and {"producer", "consumer"} <= {n for n, v in r.items() if v["alive"]}
+            and r["producer"].get("pid")  # from its status messages, after liveliness
             and r
         ),
         timeout=60,

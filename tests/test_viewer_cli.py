@@ -14,6 +14,7 @@ from common.bus import BusConfig
 from common.config import ConfigError
 from services.viewer.cli import _start_sinks, view_main
 from services.viewer.process import RerunProcess
+from tests.conftest import wait_for
 
 
 def _entities(path: Path) -> set[str]:
@@ -56,9 +57,15 @@ def test_serve_binds_loopback_and_the_server_ends_with_the_viewer() -> None:
         sinks = _start_sinks(children, None, True, False, "127.0.0.1", 0, 0, "1GB", "64MiB")
         assert len(sinks) == 1 and len(children) == 1
         server = children[0]
-        listen = _listening(server.pid)
+
+        # gRPC and the web viewer (the web port can open a moment after the gRPC one)
+        def both() -> set[tuple[str, int]] | None:
+            ls = _listening(server.pid)
+            return ls if len(ls) >= 2 else None
+
+        listen = wait_for(both, timeout=20)
+        assert listen, _listening(server.pid)
         assert server.grpc_port in {port for _, port in listen}
-        assert len(listen) >= 2  # gRPC and the web viewer
         assert {ip for ip, _ in listen} == {"127.0.0.1"}, listen
     finally:
         for c in children:
