@@ -27,6 +27,7 @@ from typing import Any, Generic, Literal, Protocol, TypeVar
 
 import zenoh
 
+from . import rtmem
 from .config import ConfigError
 from .messages import SERVICE_TOKEN_GROUP, Topic
 from .robot import ROBOT
@@ -53,6 +54,7 @@ class BusConfig:
     shm_pool_mib: int = 32
     shm_threshold: int = 3072  # payloads of at least this many bytes use shared memory
     lease_ms: int = 1000  # a hung peer's liveliness token drops after this
+    rt_heap: bool = True  # keep freed heap and serve large blocks from it (common.rtmem)
 
     def __post_init__(self) -> None:
         if not self.robot or "/" in self.robot or "*" in self.robot:
@@ -196,8 +198,9 @@ class Subscriber(Generic[M]):
 
     def try_recv(self) -> M | None:
         """The next (fifo) or newest (latest) valid message, or None if there is none."""
+        recv = self._source.try_recv
         while True:
-            data = self._source.try_recv()
+            data = recv()
             if data is None:
                 return None
             msg = self._decode(data)
@@ -259,16 +262,23 @@ class ZenohSource:
             zenoh.handlers.RingChannel(1) if mode == "latest" else zenoh.handlers.FifoChannel(depth)
         )
         self._sub = session.declare_subscriber(key, handler)
-        self.shm_received = 0  # buffers that arrived in zenoh shared memory
+        self.shm_received = 0  # sampled buffers that arrived in zenoh shared memory
+        self.shm_checked = 0  # large buffers checked for shared memory
+        self._large = 0
 
     def try_recv(self) -> bytes | None:
         sample = self._sub.try_recv()
         if sample is None:
             return None
         payload = sample.payload
-        if len(payload) >= 3072 and _is_shm(payload):
-            self.shm_received += 1
-        return payload.to_bytes()
+        data = payload.to_bytes()
+        if len(data) >= 3072:
+            # `as_shm` costs ~10 us a call: sample it (the first 8, then 1 in 256)
+            self._large += 1
+            if self._large <= 8 or self._large % 256 == 0:
+                self.shm_checked += 1
+                self.shm_received += _is_shm(payload)
+        return data
 
     def close(self) -> None:
         self._sub.undeclare()
@@ -304,6 +314,8 @@ class ZenohBus:
 
     def __init__(self, cfg: BusConfig | None = None) -> None:
         self.cfg = cfg or BusConfig()
+        if self.cfg.rt_heap:
+            rtmem.configure()
         try:
             self.session = zenoh.open(self.cfg.zenoh_config())
         except zenoh.ZError as e:

@@ -91,7 +91,10 @@ class Field:
     def __get__(self, obj: Message | None, owner: type) -> Field | np.ndarray:
         if obj is None:
             return self
-        return obj._values[self.name]
+        v = obj._values
+        if v is None:
+            v = obj._views()
+        return v[self.name]
 
     def spec(self) -> str:
         dims = ",".join(str(d) for d in self.shape)
@@ -137,7 +140,10 @@ class Message:
     SCHEMA_HASH: ClassVar[int] = 0
     _layouts: ClassVar[dict[tuple[int, ...], Layout]]
 
-    __slots__ = ("_values", "seq", "sim_ns", "wall_ns", "_wire")
+    # `_values` is None on a decoded message until a field is read: decoding checks the
+    # header and size only, and the read-only views on `_buf` are made on first access
+    # (a relay or a latest-value reader that skips a message never pays for them).
+    __slots__ = ("_values", "seq", "sim_ns", "wall_ns", "_wire", "_buf", "_lay")
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
@@ -169,7 +175,9 @@ class Message:
                 f"{type(self).__name__}: unknown field(s) {sorted(unknown)}; "
                 f"fields are {sorted(names)}"
             )
-        self._values: dict[str, np.ndarray] = {}
+        self._values: dict[str, np.ndarray] | None = {}
+        self._buf: bytes | bytearray | memoryview | None = None
+        self._lay: Layout | None = None
         for f in self.FIELDS:
             if f.name in values:
                 arr = np.asarray(values[f.name], dtype=f.dtype)
@@ -177,19 +185,38 @@ class Message:
                 raise TypeError(f"{type(self).__name__}.{f.name} has dynamic shape: pass it")
             else:
                 arr = np.zeros(f.concrete_shape({}), dtype=f.dtype)
-            self._values[f.name] = arr
+            self._values[f.name] = arr  # type: ignore[index]
         self.seq = 0
         self.sim_ns = 0
         self.wall_ns = 0
         self._wire: bytes | None = None
 
     def __repr__(self) -> str:
-        parts = ", ".join(f"{k}={v.dtype}{list(v.shape)}" for k, v in self._values.items())
+        parts = ", ".join(f"{k}={v.dtype}{list(v.shape)}" for k, v in self._fields().items())
         return f"{type(self).__name__}(seq={self.seq}, sim_ns={self.sim_ns}, {parts})"
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The field arrays by name (views, not copies)."""
-        return dict(self._values)
+        return dict(self._fields())
+
+    def _fields(self) -> dict[str, np.ndarray]:
+        v = self._values
+        return self._views() if v is None else v
+
+    def _views(self) -> dict[str, np.ndarray]:
+        """Make the read-only field views of a decoded message (once)."""
+        data, lay = self._buf, self._lay
+        assert data is not None and lay is not None
+        values: dict[str, np.ndarray] = {}
+        for name, dtype, shape, off, count in lay.slots:
+            arr = np.frombuffer(data, dtype, count, off)
+            if len(shape) != 1:
+                arr = arr.reshape(shape)
+            if arr.flags.writeable:  # a bytearray or writable memoryview was decoded
+                arr.flags.writeable = False
+            values[name] = arr
+        self._values = values
+        return values
 
     # -- layout -------------------------------------------------------------------------
 
@@ -220,6 +247,9 @@ class Message:
         """Values of the dynamic dimensions, read off the field arrays."""
         if not self.SYMBOLS:
             return ()
+        if self._values is None:
+            assert self._lay is not None
+            return self._lay.dims
         found: dict[str, int] = {}
         for f in self.FIELDS:
             arr = self._values[f.name]
@@ -250,7 +280,10 @@ class Message:
 
     @classmethod
     def decode(cls, data: bytes | bytearray | memoryview) -> Self:
-        """Decode `data` into an instance whose fields are read-only views on `data`."""
+        """Decode `data`: check the header and size; fields are read-only views on `data`.
+
+        The views are made when a field is first read (checks never wait for that).
+        """
         magic, version, _flags, schema_hash, seq, sim_ns, wall_ns, size, ndims = read_header(data)
         if schema_hash != cls.SCHEMA_HASH:
             raise BadSchema(
@@ -265,17 +298,10 @@ class Message:
                 f"{cls.__name__}: {len(data)} bytes (header says {size}), layout needs {lay.size}"
             )
         msg = cls.__new__(cls)
-        values: dict[str, np.ndarray] = {}
-        for name, dtype, shape, off, count in lay.slots:
-            arr = np.frombuffer(data, dtype, count, off)
-            if len(shape) != 1:
-                arr = arr.reshape(shape)
-            if arr.flags.writeable:  # a bytearray or writable memoryview was passed
-                arr.flags.writeable = False
-            values[name] = arr
-        msg._values = values
+        msg._values = None  # views are made on first field access (`_views`)
+        msg._buf, msg._lay = data, lay
         msg.seq, msg.sim_ns, msg.wall_ns = seq, sim_ns, wall_ns
-        msg._wire = data if isinstance(data, bytes) else None
+        msg._wire = data if type(data) is bytes else None
         return msg
 
     def wire(self) -> bytes | None:
@@ -327,6 +353,7 @@ class Encoder:
         msg = cls.__new__(cls)
         msg._values = dict(zip(self._names, self._views, strict=True))
         msg.seq, msg.sim_ns, msg.wall_ns, msg._wire = 0, 0, 0, None
+        msg._buf = msg._lay = None
         return msg
 
     def encode(self, msg: Message, seq: int, sim_ns: int, wall_ns: int) -> int:
@@ -348,7 +375,7 @@ class Encoder:
             lay.size,
             len(dims),
         )
-        values = msg._values
+        values = msg._fields()
         for name, view in zip(self._names, self._views, strict=True):
             arr = values[name]
             if arr is view:  # a loaned field, already in place

@@ -11,12 +11,17 @@ buffer, each put writes only the header), the echo decodes (header checks, read-
 views) and forwards what it received (`Publisher.forward`, as a relay does). The "copy"
 variant is the plain path: `put` of a message built from the caller's arrays (one copy
 per field into the reused buffer) and an echo that re-encodes the decoded message. Raw,
-HTD and copy alternate in blocks so that machine noise hits them alike.
+HTD and copy alternate message by message so that machine noise hits them alike. Both
+sides poll with `try_recv` and `sched_yield` between empty polls (a spinning poller that
+never yields starves zenoh's own I/O threads on a 2-core machine: p99 ~4 ms instead of
+~0.3 ms). The HTD pinger reads the pong's field views (raw: `np.frombuffer`); the HTD
+echo forwards without reading a field, as a relay does.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -56,7 +61,7 @@ CASES: Final = (
         lambda: Image(rgb=np.random.default_rng(0).integers(0, 255, (480, 640, 3), np.uint8)),
     ),
 )
-BLOCK = 250  # round trips per alternating block
+BLOCK = 1  # round trips per turn: raw, HTD and copy alternate message by message
 
 
 def _free_port() -> int:
@@ -70,6 +75,7 @@ def _spin(sub: Any) -> Any:
         got = sub.try_recv()
         if got is not None:
             return got
+        os.sched_yield()
 
 
 def echo(rendezvous: str) -> None:
@@ -102,6 +108,7 @@ def echo(rendezvous: str) -> None:
         ]
         bus.declare_token("bench-echo")
         while True:
+            os.sched_yield()
             for n, raw_sub in raw_subs.items():
                 s = raw_sub.try_recv()
                 if s is not None:
@@ -133,7 +140,7 @@ def _htd_block(pub: Any, sub: Any, msg: Message, n: int) -> list[float]:
     for i in range(n):
         t0 = time.perf_counter()
         pub.put(msg, i)
-        _spin(sub)
+        _spin(sub).arrays()  # the field views, as raw's np.frombuffer
         out.append(time.perf_counter() - t0)
     return out
 

@@ -211,3 +211,34 @@ def test_decoded_messages_keep_their_received_buffer() -> None:
     assert got.wire() is data
     assert m.HandForce.decode(bytearray(data)).wire() is None  # only immutable buffers
     assert sample(m.HandForce).wire() is None
+
+
+def test_decode_checks_at_once_and_makes_the_views_on_first_read() -> None:
+    img = sample(m.Image)
+    data = img.encode(3, 4, 5)
+    got = m.Image.decode(data)
+    assert got._values is None  # no views yet: a relay never pays for them
+    assert got.dims() == img.dims() and got.seq == 3  # the header alone answers these
+    assert got.rgb.tolist() == img.rgb.tolist()
+    assert np.shares_memory(got.rgb, np.frombuffer(data, np.uint8))
+    assert not got.rgb.flags.writeable
+    assert got.arrays()["rgb"] is got.rgb  # made once
+    # a bytearray is decoded into read-only views too, made lazily as well
+    mutable = m.Image.decode(bytearray(data))
+    assert not mutable.rgb.flags.writeable
+    # a broken buffer is refused by decode itself, not when a field is read later
+    with pytest.raises(BadSize):
+        m.Image.decode(data[:-1])
+    # a decoded message re-encodes (through its views) to the same bytes
+    assert got.encode(3, 4, 5) == data
+
+
+def test_heap_settings_are_taken_by_glibc() -> None:
+    import ctypes.util
+
+    from common import rtmem
+
+    if ctypes.util.find_library("c") is None:  # pragma: no cover
+        pytest.skip("no C library found")
+    assert rtmem.configure() is True
+    assert rtmem.configure() is True  # once per process, idempotent
