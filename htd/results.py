@@ -23,7 +23,9 @@ import json
 import platform
 import subprocess
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -54,13 +56,15 @@ class State:
     def __init__(self, out: Path) -> None:
         self.path = out / "state.json"
         self.data: dict[str, Any] = json.loads(self.path.read_text()) if self.path.exists() else {}
+        self._lock = threading.Lock()  # training jobs run in parallel (--jobs)
 
     def add(self, stage: str, cmd: list[str], seconds: float) -> None:
-        runs = self.data.setdefault(stage, [])
-        runs.append({"cmd": " ".join(cmd), "wall_s": round(seconds, 1)})
-        tmp = self.path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.data, indent=1))
-        tmp.replace(self.path)
+        with self._lock:
+            runs = self.data.setdefault(stage, [])
+            runs.append({"cmd": " ".join(cmd), "wall_s": round(seconds, 1)})
+            tmp = self.path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(self.data, indent=1))
+            tmp.replace(self.path)
 
     def wall_s(self, stage: str) -> float:
         return float(sum(r["wall_s"] for r in self.data.get(stage, [])))
@@ -70,11 +74,18 @@ def htd(*args: str) -> list[str]:
     return [sys.executable, "-m", "htd.cli", *args]
 
 
-def _run(state: State, stage: str, cmd: list[str], stdout: Path | None = None) -> None:
+def _run(
+    state: State, stage: str, cmd: list[str], stdout: Path | None = None, log: Path | None = None
+) -> None:
+    """Run one stage's command; `log`: append its stderr (and stdout) there instead."""
     shown = ["htd", *cmd[3:]]
     print(f"[results] {stage}: {' '.join(shown)}", file=sys.stderr, flush=True)
     t0 = time.monotonic()
-    if stdout is None:
+    if log is not None:
+        log.parent.mkdir(parents=True, exist_ok=True)
+        with open(log, "a") as f:
+            rc = subprocess.call(cmd, stdout=f, stderr=f)
+    elif stdout is None:
         rc = subprocess.call(cmd)
     else:
         tmp = stdout.with_suffix(".part")
@@ -111,6 +122,7 @@ def collect(args: argparse.Namespace, out: Path, state: State) -> None:
 
 
 def train(args: argparse.Namespace, out: Path, state: State, preset: str) -> None:
+    """Train one preset (resumed); with --jobs > 1 its output goes to OUT/logs/P.train.log."""
     run = out / "runs" / preset
     if run_step(run) >= args.steps:
         return
@@ -119,7 +131,8 @@ def train(args: argparse.Namespace, out: Path, state: State, preset: str) -> Non
               *sum((["--set", s] for s in args.train_set), []))  # fmt: skip
     if run_step(run) > 0:
         cmd += ["--resume", "latest"]
-    _run(state, f"train/{preset}", cmd)
+    log = out / "logs" / f"{preset}.train.log" if args.jobs > 1 else None
+    _run(state, f"train/{preset}", cmd, log=log)
 
 
 def evaluate(args: argparse.Namespace, out: Path, state: State, preset: str) -> None:
@@ -128,7 +141,8 @@ def evaluate(args: argparse.Namespace, out: Path, state: State, preset: str) -> 
         return
     dest.parent.mkdir(parents=True, exist_ok=True)
     cmd = htd("eval", "--task", args.task, "--checkpoint", str(out / "runs" / preset / "latest"),
-              "--episodes", str(args.eval_episodes), "--json")  # fmt: skip
+              "--episodes", str(args.eval_episodes), "--json",
+              *sum((["--set", s] for s in args.eval_set), []))  # fmt: skip
     _run(state, f"eval/{preset}", cmd, stdout=dest)
 
 
@@ -208,6 +222,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--train-episodes", default="success", choices=("all", "complete", "success"))
     ap.add_argument("--collect-set", action="append", default=[], metavar="SERVICE.KEY=VALUE")
     ap.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument(
+        "--eval-set",
+        action="append",
+        default=[],
+        metavar="SERVICE.KEY=VALUE",
+        help="override for every htd eval, e.g. policy.execution=ensemble",
+    )
+    ap.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="presets trained at once (each one process; 1 torch thread each "
+        "is best on a small CPU: --train-set cpu_threads=1)",
+    )
     ap.add_argument("--doc", default="docs/results.md", help="where the table is written")
     ap.add_argument("--stages", nargs="+", default=["collect", "train", "eval", "report"],
                     choices=("collect", "train", "eval", "report"))  # fmt: skip
@@ -217,9 +245,12 @@ def main(argv: list[str] | None = None) -> int:
     state = State(out)
     if "collect" in args.stages:
         collect(args, out, state)
-    for p in args.presets:
-        if "train" in args.stages:
-            train(args, out, state, p)
+    if "train" in args.stages:
+        if args.jobs < 1:
+            ap.error(f"--jobs: {args.jobs}; must be at least 1")
+        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            for f in [pool.submit(train, args, out, state, p) for p in args.presets]:
+                f.result()  # the first failure stops the run (the others finish first)
     for p in args.presets:
         if "eval" in args.stages:
             evaluate(args, out, state, p)

@@ -11,9 +11,19 @@ import pytest
 from htd import results
 
 
-def _fake_run(calls: list[list[str]]) -> Any:
-    def run(state: results.State, stage: str, cmd: list[str], stdout: Path | None = None) -> None:
+def _fake_run(calls: list[list[str]], logs: list[Path] | None = None) -> Any:
+    logs = [] if logs is None else logs
+
+    def run(
+        state: results.State,
+        stage: str,
+        cmd: list[str],
+        stdout: Path | None = None,
+        log: Path | None = None,
+    ) -> None:
         calls.append(cmd[3:])
+        if log is not None:
+            logs.append(log)
         state.add(stage, ["htd", *cmd[3:]], 1.5)
         if stdout is not None:
             preset = stdout.stem
@@ -72,3 +82,28 @@ def test_a_failed_stage_stops_the_run_with_its_command(tmp_path: Path) -> None:
     with pytest.raises(SystemExit, match="train/act failed"):
         results._run(state, "train/act", ["python", "-c", "raise SystemExit(3)"])  # noqa: SLF001
     assert state.data["train/act"][0]["cmd"]
+
+
+def test_parallel_training_jobs_log_to_files_and_evals_take_overrides(
+    tmp_path: Path, monkeypatch: Any
+) -> None:
+    out = tmp_path / "res"
+    rec = out / "recordings"
+    rec.mkdir(parents=True)
+    (rec / "ep0.mcap").write_bytes(b"")
+    calls: list[list[str]] = []
+    logs: list[Path] = []
+    monkeypatch.setattr(results, "_run", _fake_run(calls, logs))
+    monkeypatch.setattr(results, "data_summary", lambda rec: {
+        "episodes": 1, "successes": 1, "sim_seconds": 16.0})  # fmt: skip
+    argv = ["--out", str(out), "--demos", "1", "--steps", "10", "--eval-episodes", "2",
+            "--presets", "act", "htd", "htd_no_td", "--jobs", "2", "--doc",
+            str(tmp_path / "r.md"), "--eval-set", "policy.execution=ensemble"]  # fmt: skip
+    assert results.main(argv) == 0
+    trains = [c for c in calls if c[0] == "train"]
+    assert sorted(c[2] for c in trains) == ["act", "htd", "htd_no_td"]
+    assert sorted(p.name for p in logs) == ["act.train.log", "htd.train.log", "htd_no_td.train.log"]
+    evals = [c for c in calls if c[0] == "eval"]
+    assert len(evals) == 3 and all(c[-2:] == ["--set", "policy.execution=ensemble"] for c in evals)
+    with pytest.raises(SystemExit):
+        results.main([*argv[:-2], "--jobs", "0"])
