@@ -8,6 +8,7 @@ import shutil
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
@@ -219,6 +220,38 @@ def test_a_spare_model_of_the_same_config_is_loaded_into(good: Path, tmp_path: P
     other = preset("htd", **{**tiny_model(), "d_ffn": 32})
     q = read_checkpoint(random_checkpoint(tmp_path / "o", other), 30.0, spare)
     assert q.model is not spare and q.config == other  # another architecture: built anew
+
+
+def test_a_spare_actor_is_refit_instead_of_traced_and_acts_as_a_fresh_one(
+    good: Path, tmp_path: Path
+) -> None:
+    from training.models import HTD, Actor
+
+    spare = HTD(CFG).eval()
+    actor = Actor(spare)  # random weights, traced once
+    traced = actor.traced
+    p = read_checkpoint(good, 30.0, spare, actor)
+    assert p.actor is actor and actor.traced is traced  # refit in place: no new trace
+    obs = observation_messages((48, 64))
+    fresh = read_checkpoint(good, 30.0)  # a new model and a newly traced actor
+    assert fresh.actor is not actor
+    got, _ = p.infer(obs)
+    want, _ = fresh.infer(obs)
+    for k in want:
+        np.testing.assert_allclose(got[k], want[k], rtol=0, atol=1e-6)
+    # a loader hands the spare actor to the next load, and keeps it when a load is refused
+    loader = BackgroundLoader(30.0, lambda: obs)
+    loader.recycle(HTD(CFG).eval(), actor)
+    bad = tmp_path / "bad"
+    shutil.copytree(good, bad)
+    (bad / "model.safetensors").write_bytes(b"not weights")
+    assert loader.load(str(bad)).policy is None
+    r = loader.load(str(random_checkpoint(tmp_path / "twin", CFG, seed=5)))
+    assert r.policy is not None and r.policy.actor is actor
+    # another architecture is not refit: it gets its own actor
+    other = preset("htd", **{**tiny_model(), "d_ffn": 32})
+    q = read_checkpoint(random_checkpoint(tmp_path / "o", other), 30.0, None, actor)
+    assert q.actor is not actor and q.config == other
 
 
 def test_the_committed_tiny_checkpoint_loads_and_acts_with_this_code() -> None:

@@ -63,11 +63,13 @@ class Policy:
     path: str  # the resolved checkpoint folder
     sha256: str  # of model.safetensors
     step: int  # training step (-1 if the checkpoint does not say)
-    #: the deployment fast path over a snapshot of `model` (training.models.infer)
-    actor: Actor = field(init=False, repr=False)
+    #: the deployment fast path over a snapshot of `model` (training.models.infer); built
+    #: here unless given (a spare actor refit with `model`'s weights)
+    actor: Actor | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "actor", Actor(self.model))
+        if self.actor is None:
+            object.__setattr__(self, "actor", Actor(self.model))
 
     @property
     def action_keys(self) -> tuple[str, ...]:
@@ -84,6 +86,7 @@ class Policy:
         if dream and self.config.dream_force:
             pred, _, _ = self.model(batch)  # runs the dream heads too
         else:
+            assert self.actor is not None  # set in __post_init__
             pred = self.actor(batch)
         acts = unnormalize_actions(pred, self.stats)
         out = {k: v[0].float().numpy() for k, v in acts.items()}
@@ -156,12 +159,16 @@ def _short(x: Any) -> str:
     return s if len(s) <= 40 else s[:37] + "..."
 
 
-def read_checkpoint(path: str | Path, rate_hz: float, spare: HTD | None = None) -> Policy:
+def read_checkpoint(
+    path: str | Path, rate_hz: float, spare: HTD | None = None, spare_actor: Actor | None = None
+) -> Policy:
     """Steps 1-4 of the module docstring; raises Refused with the reason.
 
     `spare`: a model instance nobody runs; if its config is the checkpoint's, the weights
     are loaded into it (strictly) instead of building a new model, which is most of the
-    Python work of a load (~0.1-0.2 s that would compete with the ticks for the GIL)."""
+    Python work of a load (~0.1-0.2 s that would compete with the ticks for the GIL).
+    `spare_actor`: an Actor nobody runs; if its config is the checkpoint's, it is refit with
+    the new weights (`Actor.refit`, ~0.2 s) instead of tracing a new one (~2-3 s of CPU)."""
     d = resolve(path)
     for name in (CONFIG_FILE, WEIGHTS_FILE):
         if not (d / name).is_file():
@@ -200,8 +207,15 @@ def read_checkpoint(path: str | Path, rate_hz: float, spare: HTD | None = None) 
     if bad:
         raise Refused(f"non-finite weights in {len(bad)} tensors (first: {bad[0]})")
     step = extra.get("step", -1)
+    actor = None
+    if spare_actor is not None and spare_actor.model.config == config:
+        try:
+            spare_actor.refit(model)
+            actor = spare_actor
+        except ValueError as e:  # build a fresh actor instead
+            log.warning("spare actor not reusable (%s); building a new one", e)
     return Policy(model, config, extra["stats"], spec, str(d), sha,
-                  int(step) if isinstance(step, int) else -1)  # fmt: skip
+                  int(step) if isinstance(step, int) else -1, actor)  # fmt: skip
 
 
 def dry_run(policy: Policy, latest: Mapping[str, Message]) -> None:
@@ -264,6 +278,7 @@ class BackgroundLoader:
         self.results: queue.SimpleQueue[LoadResult] = queue.SimpleQueue()
         self.busy = threading.Event()
         self._spare: HTD | None = None  # a model instance to load into (see read_checkpoint)
+        self._spare_actor: Actor | None = None  # an actor to refit (see read_checkpoint)
         self._spare_lock = threading.Lock()
         self.seen: set[tuple[str, int, int]] = set()  # watched candidates already tried
         self.nice = nice
@@ -276,10 +291,12 @@ class BackgroundLoader:
                 self.seen.add(key)
         self._thread.start()
 
-    def recycle(self, model: HTD) -> None:
-        """Hand back a model nobody runs any more (the one a swap replaced)."""
+    def recycle(self, model: HTD, actor: Actor | None = None) -> None:
+        """Hand back a model (and its actor) nobody runs any more (the ones a swap replaced)."""
         with self._spare_lock:
             self._spare = model
+            if actor is not None:
+                self._spare_actor = actor
 
     def submit(self, path: str) -> None:
         self.busy.set()
@@ -328,8 +345,9 @@ class BackgroundLoader:
             self.seen.add(key)
         with self._spare_lock:
             spare, self._spare = self._spare, None
+            spare_actor, self._spare_actor = self._spare_actor, None
         try:
-            policy = read_checkpoint(path, self.rate_hz, spare)
+            policy = read_checkpoint(path, self.rate_hz, spare, spare_actor)
             if self.spec is not None:
                 diff = spec_diff(policy.spec, self.spec)
                 if diff:
@@ -337,8 +355,11 @@ class BackgroundLoader:
             latest = self._wait_observation()
             dry_run(policy, latest)
         except Exception as e:  # an unexpected error is a refusal too, never a crash
-            if spare is not None:
-                self.recycle(spare)  # it may hold part of the refused weights: still spare
+            if spare is not None:  # it may hold part of the refused weights: still spare
+                self.recycle(spare, spare_actor)
+            elif spare_actor is not None:
+                with self._spare_lock:
+                    self._spare_actor = spare_actor
             if isinstance(e, Refused):
                 log.warning("checkpoint %s refused: %s", path, e)
                 return refused_result(path, str(e), t0)

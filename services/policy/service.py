@@ -44,7 +44,7 @@ from common.clock import Schedule
 from common.config import ConfigError
 from common.service import Input, Service, ServiceConfig, Tick
 from common.wire import Message, text
-from training.models import HTD
+from training.models import HTD, Actor
 from training.processor import step_to_commands
 
 from .chunks import Chunk, ChunkExecutor
@@ -67,7 +67,9 @@ class PolicyConfig(ServiceConfig):
     obs_deadline_s: observation inputs older than this are stale (no inference).
     state_sync_hz / camera_sync_hz: lockstep producers' rates to wait for (None: newest).
     publish_dream: publish the dreamed future forces on policy/dream. torch_threads:
-    intra-op threads (1 is fastest on a shared 2-core machine)."""
+    intra-op threads (1 is fastest on a shared 2-core machine). spare_actor: build a second
+    fast-path actor at start (one more trace, ~2-3 s) that hot swaps refit in place, so no
+    swap traces a model while the policy runs."""
 
     rate_hz: float = 50.0
     infer_hz: float = 30.0
@@ -84,6 +86,7 @@ class PolicyConfig(ServiceConfig):
     torch_threads: int = 1
     dry_run_timeout_s: float = 10.0
     switch_interval_s: float = 0.0005  # sys.setswitchinterval for this process
+    spare_actor: bool = True
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -147,8 +150,9 @@ class PolicyService(Service[PolicyConfig]):
             cfg.infer_hz, self.observation, spec, cfg.watch_dir, cfg.watch_period_s,
             cfg.dry_run_timeout_s,
         )  # fmt: skip
-        if self.pending is not None:  # build the spare now, before any tick depends on us
-            self.loader.recycle(HTD(self.pending.config).eval())
+        if self.pending is not None:  # build the spares now, before any tick depends on us
+            spare = HTD(self.pending.config).eval()
+            self.loader.recycle(spare, Actor(spare) if cfg.spare_actor else None)
         self.loader.start(skip=cfg.checkpoint or None)
         if cfg.watch_dir and not Path(cfg.watch_dir).is_dir():
             log.warning("watch_dir %s does not exist (yet); watching for it", cfg.watch_dir)
@@ -216,7 +220,9 @@ class PolicyService(Service[PolicyConfig]):
             old = self.policy
             self.policy, self.pending, self.reason = res.policy, None, ""
             if old is not None and old.model is not res.policy.model:
-                self.loader.recycle(old.model)  # the next load reuses it: no model building
+                # the next load reuses them: no model building, no tracing
+                self.loader.recycle(old.model, old.actor if old.actor is not res.policy.actor
+                                    else None)  # fmt: skip
             self.swaps += 1
             self.last_infer = None  # the new model runs on this tick
             log.info(

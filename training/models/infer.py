@@ -14,7 +14,7 @@ docs/models.md ("Latency"):
   this CPU). The ImageNet normalization before and everything after the backbone stay
   float32. The backbone features differ from float32 by ~0.7% (relative norm), the
   actions by ~0.1-0.2%. CUDA training under bf16 autocast sees the same rounding.
-- **TorchScript** (`jit`). The act graph is traced at the given batch size and frozen. At
+- **TorchScript** (`jit`). The act graph is traced at the given batch size. At
   batch 1 the model is per-op overhead more than FLOPs: tracing removes the Python side
   (~5 ms of ~22 ms at 1 thread), and a traced call runs without the GIL, so a busy Python
   thread (the policy's checkpoint loader) does not stretch it. The trace is checked against
@@ -23,6 +23,11 @@ docs/models.md ("Latency"):
 - Inputs whose shapes or dtypes differ from the traced ones (another batch size) run the
   eager snapshot, which also raises the model's own errors for wrong inputs. A model on a
   GPU gets neither choice (they were measured on CPU only): the actor is its eager snapshot.
+- **Refit** (`refit(model)`): the weights of another model of the same config go into the
+  snapshot in place. The trace is not frozen (freezing would bake the weights into the
+  graph as constants; unfrozen it reads the snapshot's parameters, ~1-3 % slower), so it
+  runs the new weights at once: a hot swap builds no trace (~2 s of CPU that would compete
+  with the running policy) and keeps the graph the profiling executor already optimized.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ import warnings
 from collections.abc import Mapping
 from functools import cache
 from pathlib import Path
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -181,45 +187,84 @@ class Actor:
         batch: int = 1,
         warmup: int = 3,
     ) -> None:
-        snap = copy.deepcopy(model).eval()
-        snap.dreams = nn.ModuleDict()
-        snap.teacher = None
-        for p in snap.parameters():
-            p.requires_grad_(False)
-        on_cpu = all(p.device.type == "cpu" for p in snap.parameters())
+        on_cpu = all(p.device.type == "cpu" for p in model.parameters())
         if not on_cpu:  # the choices below were measured on CPU only
             backbone_bf16, jit = False, False
-        fold_constant_queries(snap)
         self.backbone_bf16 = bf16_native() if backbone_bf16 is None else backbone_bf16
-        if self.backbone_bf16:
-            snap.tokenizer.backbone = Bf16Backbone(snap.tokenizer.backbone)  # type: ignore[assignment]
+        self.warmup, self.batch = warmup, batch
+        snap = self._snapshot(model)
         self.model = snap
         self.input_keys = snap.input_keys
         self.action_keys = tuple(snap.config.action_dims)
         example = example_obs(snap, batch)
         self._shapes = {k: (v.shape, v.dtype) for k, v in example.items()}
         self.traced: torch.jit.ScriptModule | None = None
+        self._refittable = True  # the eager snapshot always is; a trace is checked in _trace
         if jit:
             try:
                 self.traced = self._trace(example, warmup)
             except Exception as e:  # a model this torch cannot trace still runs, eagerly
                 log.warning("TorchScript trace failed, running eagerly: %s", e)
 
+    def _snapshot(self, model: HTD) -> HTD:
+        """An eval copy of `model` without dream heads and teacher, constant queries folded,
+        the backbone in bf16 if chosen: what runs."""
+        # dream heads and teacher never run: the memo makes deepcopy skip them
+        memo: dict[int, Any] = {id(model.dreams): nn.ModuleDict(), id(model.teacher): None}
+        snap = copy.deepcopy(model, memo).eval()
+        for p in snap.parameters():
+            p.requires_grad_(False)
+        fold_constant_queries(snap)
+        if self.backbone_bf16:
+            snap.tokenizer.backbone = Bf16Backbone(snap.tokenizer.backbone)  # type: ignore[assignment]
+        return snap
+
     def _trace(self, example: dict[str, Tensor], warmup: int) -> torch.jit.ScriptModule:
         xs = tuple(example[k] for k in self.input_keys)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # deprecation and tracer warnings
             with torch.no_grad():
-                traced = torch.jit.freeze(
-                    torch.jit.trace(_Positional(self.model).eval(), xs, check_trace=False)
-                )
+                traced = torch.jit.trace(_Positional(self.model).eval(), xs, check_trace=False)
+        with torch.inference_mode():
+            for _ in range(max(1, warmup)):  # the first calls profile and optimize the graph
+                traced(*xs)
+        self._check(traced, example)
+        # refit writes into the snapshot's tensors: the trace must read every one of them
+        shared = {t.data_ptr() for t in traced.state_dict().values()}
+        self._refittable = all(t.data_ptr() in shared for t in self.model.state_dict().values())
+        return traced
+
+    def _check(self, traced: torch.jit.ScriptModule, example: dict[str, Tensor]) -> None:
+        """The trace gives what the eager snapshot gives."""
         with torch.inference_mode():
             want = self.model.action_chunks(example)
-            for _ in range(max(1, warmup)):  # the first calls profile and optimize the graph
-                got = traced(*xs)
+            got = traced(*(example[k] for k in self.input_keys))
         for (k, w), g in zip(want.items(), got, strict=True):
             torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-5, msg=f"traced {k} differs")
-        return traced
+
+    @torch.no_grad()
+    def refit(self, model: HTD) -> None:
+        """Run `model`'s weights from now on (in place; see the module docstring).
+
+        `model` must have this actor's config. Raises ValueError, with the actor unchanged,
+        if its snapshot's tensors do not match, or if the trace does not read every tensor
+        of the snapshot (checked when it was built), so that it would not see new weights.
+        No inference runs here: the copy is the whole cost (~50 ms for the 4.9 M HTD).
+        """
+        if model.config != self.model.config:
+            raise ValueError("refit: the model's config differs from the actor's")
+        if not self._refittable:
+            raise ValueError("refit: the trace holds weights of its own (built anew instead)")
+        new = self._snapshot(model).state_dict()
+        own = self.model.state_dict()
+        if new.keys() != own.keys():
+            raise ValueError("refit: the snapshots have different tensors")
+        for k, v in new.items():
+            if v.shape != own[k].shape or v.dtype != own[k].dtype:
+                raise ValueError(f"refit: {k} is {v.dtype}{list(v.shape)}, "
+                                 f"the actor has {own[k].dtype}{list(own[k].shape)}")  # fmt: skip
+        for k, v in new.items():
+            own[k].copy_(v)
 
     def _fits(self, obs: Mapping[str, Tensor]) -> bool:
         return all(k in obs and (obs[k].shape, obs[k].dtype) == s for k, s in self._shapes.items())
