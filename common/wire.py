@@ -324,6 +324,7 @@ class Encoder:
         self._names: list[str] = []
         self._layout: Layout | None = None
         self._owned = buf is None
+        self._loaned: Message | None = None  # the newest loan of the current layout
 
     def _prepare(self, cls: type[Message], dims: tuple[int, ...]) -> Layout:
         lay = cls.layout(dims)
@@ -336,6 +337,7 @@ class Encoder:
         ]
         self._names = [s.name for s in lay.slots]
         self._key, self._layout = (cls, dims), lay
+        self._loaned = None  # older loans no longer alias these views
         if dims:
             struct.pack_into(f"<{len(dims)}I", self.buf, HEADER_SIZE, *dims)
         return lay
@@ -354,9 +356,15 @@ class Encoder:
         msg._values = dict(zip(self._names, self._views, strict=True))
         msg.seq, msg.sim_ns, msg.wall_ns, msg._wire = 0, 0, 0, None
         msg._buf = msg._lay = None
+        self._loaned = msg
         return msg
 
     def encode(self, msg: Message, seq: int, sim_ns: int, wall_ns: int) -> int:
+        lay = self._layout
+        if msg is self._loaned and lay is not None:  # its fields are the buffer: header only
+            HEADER.pack_into(self.buf, 0, MAGIC, VERSION, 0, msg.SCHEMA_HASH, seq, sim_ns,
+                             wall_ns, lay.size, len(lay.dims))  # fmt: skip
+            return lay.size
         cls = type(msg)
         dims = msg.dims() if cls.SYMBOLS else ()
         lay = self._layout
