@@ -161,6 +161,18 @@ def data_summary(rec: Path) -> dict[str, Any]:
     return {"episodes": n, "successes": ok, "sim_seconds": round(seconds, 1)}
 
 
+def _ends(per_episode: list[dict[str, Any]]) -> str:
+    """How the evaluated episodes ended, e.g. "success 3, fallen 15 (median 2.1 s)"."""
+    reasons: dict[str, list[float]] = {}
+    for e in per_episode:
+        reasons.setdefault(str(e.get("reason", "?")), []).append(float(e.get("sim_s", 0.0)))
+    parts = []
+    for r, ts in sorted(reasons.items(), key=lambda kv: -len(kv[1])):
+        ts.sort()
+        parts.append(f"{r} {len(ts)} (median {ts[len(ts) // 2]:.1f} s)")
+    return ", ".join(parts) or "–"
+
+
 def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]) -> str:
     data = data_summary(out / "recordings")
     rows = []
@@ -169,14 +181,14 @@ def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]
         path = out / "eval" / f"{p}.json"
         paper = PAPER_INSERT_T.get(p, "–")
         if not path.exists():
-            rows.append(f"| {LABELS.get(p, p)} (`{p}`) | – | – | {paper} | – |")
+            rows.append(f"| {LABELS.get(p, p)} (`{p}`) | – | – | {paper} | – | – |")
             continue
         s = json.loads(path.read_text())
         seeds = s.get("seeds", seeds) or [e.get("seed") for e in s.get("per_episode", [])]
         rows.append(
             f"| {LABELS.get(p, p)} (`{p}`) | {s['success_rate']:.2f} "
             f"| {s['score_mean']:.3f} ± {s['score_sem']:.3f} | {paper} "
-            f"| {run_step(out / 'runs' / p)} |"
+            f"| {run_step(out / 'runs' / p)} | {_ends(s.get('per_episode', []))} |"
         )
     lines = [
         "# Results: the paper's comparison in simulation (insert_t)",
@@ -198,8 +210,9 @@ def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]
         + ", ".join(f"{p} {state.wall_s(f'eval/{p}') / 60:.1f} min" for p in presets)
         + ".",
         "",
-        "| model | success rate | task score (mean ± SEM) | paper, real robot | steps |",
-        "|---|---|---|---|---|",
+        "| model | success rate | task score (mean ± SEM) | paper, real robot | steps "
+        "| episodes ended by |",
+        "|---|---|---|---|---|---|",
         *rows,
         "",
         "Commands run (from `state.json`):",

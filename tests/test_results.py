@@ -30,7 +30,8 @@ def _fake_run(calls: list[list[str]], logs: list[Path] | None = None) -> Any:
             stdout.write_text(json.dumps({
                 "task": "insert_t", "checkpoint": preset, "episodes": 2,
                 "success_rate": 0.5, "score_mean": 0.6, "score_sem": 0.1,
-                "per_episode": [{"seed": 1_000_000}, {"seed": 1_000_001}],
+                "per_episode": [{"seed": 1_000_000, "reason": "fallen", "sim_s": 2.0},
+                                {"seed": 1_000_001, "reason": "success", "sim_s": 9.0}],
             }))  # fmt: skip
 
     return run
@@ -65,6 +66,7 @@ def test_stages_resume_where_their_outputs_stop(tmp_path: Path, monkeypatch: Any
     assert [e[e.index("--checkpoint") + 1].split("/")[-2] for e in evals] == ["act", "htd"]
     text = doc.read_text()
     assert "| ACT (vision + proprio) (`act`) | 0.50 | 0.600 ± 0.100 | 0.35 | 40 |" in text
+    assert "| 40 | fallen 1 (median 2.0 s), success 1 (median 9.0 s) |" in text
     assert "4 successful" in text and "htd eval --task insert_t" in text
     # everything present: a second run starts nothing and rewrites the same table
     calls.clear()
