@@ -203,6 +203,11 @@ def test_a_loaned_message_is_encoded_in_place_without_copying_its_fields() -> No
     fresh.rgb[...] = 5
     enc.encode(fresh, 7, 0, 0)
     assert m.Image.decode(bytes(enc.buf)).rgb.tolist() == np.full((2, 2, 3), 5).tolist()
+    # the encoder's own current loan takes the header-only path: the same bytes as a copy
+    assert bytes(enc.buf) == fresh.encode(7, 0, 0)
+    enc.encode(fresh, 8, 11, 12)
+    got = m.Image.decode(bytes(enc.buf))
+    assert (got.seq, got.sim_ns, got.wall_ns) == (8, 11, 12)
 
 
 def test_decoded_messages_keep_their_received_buffer() -> None:
