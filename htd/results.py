@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import queue
 import subprocess
 import sys
 import threading
@@ -81,7 +82,7 @@ def _run(
     shown = ["htd", *cmd[3:]]
     print(f"[results] {stage}: {' '.join(shown)}", file=sys.stderr, flush=True)
     t0 = time.monotonic()
-    if log is not None:
+    if log is not None and stdout is None:
         log.parent.mkdir(parents=True, exist_ok=True)
         with open(log, "a") as f:
             rc = subprocess.call(cmd, stdout=f, stderr=f)
@@ -89,8 +90,10 @@ def _run(
         rc = subprocess.call(cmd)
     else:
         tmp = stdout.with_suffix(".part")
-        with open(tmp, "w") as f:
-            rc = subprocess.call(cmd, stdout=f)
+        if log is not None:
+            log.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "w") as f, open(log or "/dev/null", "a") as err:
+            rc = subprocess.call(cmd, stdout=f, stderr=err if log is not None else None)
         if rc == 0:
             tmp.replace(stdout)
     state.add(stage, shown, time.monotonic() - t0)
@@ -135,15 +138,32 @@ def train(args: argparse.Namespace, out: Path, state: State, preset: str) -> Non
     _run(state, f"train/{preset}", cmd, log=log)
 
 
-def evaluate(args: argparse.Namespace, out: Path, state: State, preset: str) -> None:
+def evaluate(
+    args: argparse.Namespace, out: Path, state: State, preset: str, slots: queue.Queue[int]
+) -> None:
+    """Evaluate one preset. With --eval-jobs > 1, each running eval has a bus of its own
+    (a rendezvous port from `slots`) and its stderr goes to OUT/logs/P.eval.log."""
     dest = out / "eval" / f"{preset}.json"
     if dest.exists():
         return
     dest.parent.mkdir(parents=True, exist_ok=True)
+    if args.eval_jobs > 1:
+        slot = slots.get()
+        try:
+            bus = [f"bus.rendezvous=tcp/127.0.0.1:{args.eval_port + slot}"]
+            _eval(args, out, state, preset, dest, bus, out / "logs" / f"{preset}.eval.log")
+        finally:
+            slots.put(slot)
+    else:
+        _eval(args, out, state, preset, dest, [], None)
+
+
+def _eval(args: argparse.Namespace, out: Path, state: State, preset: str, dest: Path,
+          bus: list[str], log: Path | None) -> None:  # fmt: skip
     cmd = htd("eval", "--task", args.task, "--checkpoint", str(out / "runs" / preset / "latest"),
               "--episodes", str(args.eval_episodes), "--json",
-              *sum((["--set", s] for s in args.eval_set), []))  # fmt: skip
-    _run(state, f"eval/{preset}", cmd, stdout=dest)
+              *sum((["--set", s] for s in [*args.eval_set, *bus]), []))  # fmt: skip
+    _run(state, f"eval/{preset}", cmd, stdout=dest, log=log)
 
 
 def data_summary(rec: Path) -> dict[str, Any]:
@@ -243,6 +263,13 @@ def main(argv: list[str] | None = None) -> int:
         help="override for every htd eval, e.g. policy.execution=ensemble",
     )
     ap.add_argument(
+        "--eval-jobs",
+        type=int,
+        default=1,
+        help="evaluations at once, each on its own bus (rendezvous ports from --eval-port)",
+    )
+    ap.add_argument("--eval-port", type=int, default=7460)
+    ap.add_argument(
         "--jobs",
         type=int,
         default=1,
@@ -264,9 +291,15 @@ def main(argv: list[str] | None = None) -> int:
         with ThreadPoolExecutor(max_workers=args.jobs) as pool:
             for f in [pool.submit(train, args, out, state, p) for p in args.presets]:
                 f.result()  # the first failure stops the run (the others finish first)
-    for p in args.presets:
-        if "eval" in args.stages:
-            evaluate(args, out, state, p)
+    if "eval" in args.stages:
+        if args.eval_jobs < 1:
+            ap.error(f"--eval-jobs: {args.eval_jobs}; must be at least 1")
+        slots: queue.Queue[int] = queue.Queue()
+        for i in range(args.eval_jobs):
+            slots.put(i)
+        with ThreadPoolExecutor(max_workers=args.eval_jobs) as pool:
+            for f in [pool.submit(evaluate, args, out, state, p, slots) for p in args.presets]:
+                f.result()
     if "report" in args.stages:
         text = report(args, out, state, args.presets)
         Path(args.doc).write_text(text)

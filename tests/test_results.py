@@ -100,12 +100,19 @@ def test_parallel_training_jobs_log_to_files_and_evals_take_overrides(
         "episodes": 1, "successes": 1, "sim_seconds": 16.0})  # fmt: skip
     argv = ["--out", str(out), "--demos", "1", "--steps", "10", "--eval-episodes", "2",
             "--presets", "act", "htd", "htd_no_td", "--jobs", "2", "--doc",
-            str(tmp_path / "r.md"), "--eval-set", "policy.execution=ensemble"]  # fmt: skip
+            str(tmp_path / "r.md"), "--eval-jobs", "2",
+            "--eval-set", "policy.execution=ensemble"]  # fmt: skip
     assert results.main(argv) == 0
     trains = [c for c in calls if c[0] == "train"]
     assert sorted(c[2] for c in trains) == ["act", "htd", "htd_no_td"]
-    assert sorted(p.name for p in logs) == ["act.train.log", "htd.train.log", "htd_no_td.train.log"]
+    assert sorted(p.name for p in logs if "train" in p.name) == [
+        "act.train.log", "htd.train.log", "htd_no_td.train.log"]  # fmt: skip
     evals = [c for c in calls if c[0] == "eval"]
-    assert len(evals) == 3 and all(c[-2:] == ["--set", "policy.execution=ensemble"] for c in evals)
+    assert len(evals) == 3
+    assert all(c[-4:-2] == ["--set", "policy.execution=ensemble"] for c in evals)
+    # two evals at a time, each on a bus of its own
+    assert {c[-1] for c in evals} <= {f"bus.rendezvous=tcp/127.0.0.1:{p}" for p in (7460, 7461)}
+    assert sorted(p.name for p in logs if "eval" in p.name) == [
+        "act.eval.log", "htd.eval.log", "htd_no_td.eval.log"]  # fmt: skip
     with pytest.raises(SystemExit):
         results.main([*argv[:-2], "--jobs", "0"])
