@@ -17,8 +17,8 @@ peak heap instead of returning it to the kernel.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import logging
+import sys
 
 log = logging.getLogger("htd.rtmem")
 
@@ -34,28 +34,29 @@ _done: bool | None = None
 
 
 def configure() -> bool:
-    """Apply the heap settings (once); True if the C library took them."""
+    """Apply the heap settings (once); True if the C library took them all."""
     global _done
     if _done is not None:
         return _done
     _done = False
+    if not sys.platform.startswith("linux"):
+        return False
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or None)
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):  # not glibc (e.g. musl has no mallopt)
         log.debug("no mallopt in this C library; heap settings left alone")
         return False
     mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
     mallopt.restype = ctypes.c_int
-    ok = all(
+    took = [
         mallopt(param, value) == 1
         for param, value in (
             (M_MMAP_THRESHOLD, MMAP_THRESHOLD),
             (M_TRIM_THRESHOLD, TRIM_THRESHOLD),
             (M_TOP_PAD, TOP_PAD),
         )
-    )
-    if not ok:
+    ]
+    if not all(took):
         log.warning("mallopt refused a heap setting; large messages may page-fault")
-    _done = ok
-    return ok
+    _done = all(took)
+    return _done

@@ -282,7 +282,8 @@ class Message:
     def decode(cls, data: bytes | bytearray | memoryview) -> Self:
         """Decode `data`: check the header and size; fields are read-only views on `data`.
 
-        The views are made when a field is first read (checks never wait for that).
+        From `bytes` (what both buses deliver) the views are made when a field is first
+        read; from a bytearray or memoryview at once, since it might change size before.
         """
         magic, version, _flags, schema_hash, seq, sim_ns, wall_ns, size, ndims = read_header(data)
         if schema_hash != cls.SCHEMA_HASH:
@@ -301,7 +302,11 @@ class Message:
         msg._values = None  # views are made on first field access (`_views`)
         msg._buf, msg._lay = data, lay
         msg.seq, msg.sim_ns, msg.wall_ns = seq, sim_ns, wall_ns
-        msg._wire = data if type(data) is bytes else None
+        if type(data) is bytes:
+            msg._wire = data
+        else:  # a mutable buffer could be resized or released before a field is read
+            msg._wire = None
+            msg._views()
         return msg
 
     def wire(self) -> bytes | None:

@@ -243,6 +243,19 @@ def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]
     return "\n".join(lines)
 
 
+def _in_parallel(jobs: int, calls: list[tuple[Any, tuple[Any, ...]]]) -> None:
+    """Run `calls` with `jobs` at a time, in order. The first failure (or Ctrl-C) cancels
+    the calls not yet started, waits for the running ones, and is raised."""
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        futures = [pool.submit(fn, *a) for fn, a in calls]
+        try:
+            for f in futures:
+                f.result()
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="htd results", description=__doc__.split("\n")[0])
     ap.add_argument("--out", required=True, help="folder for recordings, runs, eval JSON, state")
@@ -280,26 +293,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stages", nargs="+", default=["collect", "train", "eval", "report"],
                     choices=("collect", "train", "eval", "report"))  # fmt: skip
     args = ap.parse_args(argv)
+    for name in ("jobs", "eval_jobs"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name.replace('_', '-')}: {getattr(args, name)}; must be at least 1")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     state = State(out)
     if "collect" in args.stages:
         collect(args, out, state)
     if "train" in args.stages:
-        if args.jobs < 1:
-            ap.error(f"--jobs: {args.jobs}; must be at least 1")
-        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-            for f in [pool.submit(train, args, out, state, p) for p in args.presets]:
-                f.result()  # the first failure stops the run (the others finish first)
+        _in_parallel(args.jobs, [(train, (args, out, state, p)) for p in args.presets])
     if "eval" in args.stages:
-        if args.eval_jobs < 1:
-            ap.error(f"--eval-jobs: {args.eval_jobs}; must be at least 1")
         slots: queue.Queue[int] = queue.Queue()
         for i in range(args.eval_jobs):
             slots.put(i)
-        with ThreadPoolExecutor(max_workers=args.eval_jobs) as pool:
-            for f in [pool.submit(evaluate, args, out, state, p, slots) for p in args.presets]:
-                f.result()
+        _in_parallel(args.eval_jobs,
+                     [(evaluate, (args, out, state, p, slots)) for p in args.presets])  # fmt: skip
     if "report" in args.stages:
         text = report(args, out, state, args.presets)
         Path(args.doc).write_text(text)

@@ -116,3 +116,23 @@ def test_parallel_training_jobs_log_to_files_and_evals_take_overrides(
         "act.eval.log", "htd.eval.log", "htd_no_td.eval.log"]  # fmt: skip
     with pytest.raises(SystemExit):
         results.main([*argv[:-2], "--jobs", "0"])
+
+
+def test_a_failed_training_stops_the_presets_not_yet_started(
+    tmp_path: Path, monkeypatch: Any
+) -> None:
+    rec = tmp_path / "res" / "recordings"
+    rec.mkdir(parents=True)
+    (rec / "ep0.mcap").write_bytes(b"")
+    started: list[str] = []
+
+    def run(state: Any, stage: str, cmd: list[str], **kw: Any) -> None:
+        started.append(stage)
+        raise SystemExit(f"results: {stage} failed")
+
+    monkeypatch.setattr(results, "_run", run)
+    argv = ["--out", str(tmp_path / "res"), "--demos", "1", "--steps", "10",
+            "--presets", "act", "htd", "htd_no_td", "--doc", str(tmp_path / "r.md")]  # fmt: skip
+    with pytest.raises(SystemExit, match="train/act failed"):
+        results.main(argv)
+    assert started == ["train/act"]  # neither later preset was started, nor any eval

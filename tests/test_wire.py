@@ -228,9 +228,9 @@ def test_decode_checks_at_once_and_makes_the_views_on_first_read() -> None:
     assert np.shares_memory(got.rgb, np.frombuffer(data, np.uint8))
     assert not got.rgb.flags.writeable
     assert got.arrays()["rgb"] is got.rgb  # made once
-    # a bytearray is decoded into read-only views too, made lazily as well
+    # a bytearray is decoded into read-only views too, made at once (it could be resized)
     mutable = m.Image.decode(bytearray(data))
-    assert not mutable.rgb.flags.writeable
+    assert mutable._values is not None and not mutable.rgb.flags.writeable
     # a broken buffer is refused by decode itself, not when a field is read later
     with pytest.raises(BadSize):
         m.Image.decode(data[:-1])
@@ -239,11 +239,11 @@ def test_decode_checks_at_once_and_makes_the_views_on_first_read() -> None:
 
 
 def test_heap_settings_are_taken_by_glibc() -> None:
-    import ctypes.util
+    import platform
 
     from common import rtmem
 
-    if ctypes.util.find_library("c") is None:  # pragma: no cover
-        pytest.skip("no C library found")
+    if platform.libc_ver()[0] != "glibc":  # pragma: no cover
+        pytest.skip("not glibc")
     assert rtmem.configure() is True
     assert rtmem.configure() is True  # once per process, idempotent

@@ -212,7 +212,7 @@ def read_checkpoint(
         try:
             spare_actor.refit(model)
             actor = spare_actor
-        except ValueError as e:  # build a fresh actor instead
+        except Exception as e:  # build a fresh actor instead; the spare may be half-copied
             log.warning("spare actor not reusable (%s); building a new one", e)
     return Policy(model, config, extra["stats"], spec, str(d), sha,
                   int(step) if isinstance(step, int) else -1, actor)  # fmt: skip
@@ -355,10 +355,10 @@ class BackgroundLoader:
             latest = self._wait_observation()
             dry_run(policy, latest)
         except Exception as e:  # an unexpected error is a refusal too, never a crash
-            if spare is not None:  # it may hold part of the refused weights: still spare
-                self.recycle(spare, spare_actor)
-            elif spare_actor is not None:
-                with self._spare_lock:
+            with self._spare_lock:  # they may hold part of the refused weights: still spare
+                if self._spare is None:  # unless the service recycled others meanwhile
+                    self._spare = spare
+                if self._spare_actor is None:  # refit rewrites every tensor: reusable
                     self._spare_actor = spare_actor
             if isinstance(e, Refused):
                 log.warning("checkpoint %s refused: %s", path, e)
