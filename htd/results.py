@@ -170,15 +170,17 @@ def data_summary(rec: Path) -> dict[str, Any]:
     """Episode count, successes and total sim duration of the recordings (from their events)."""
     from training.episodes import _window
 
-    n = ok = 0
+    n = ok = partial = 0
     seconds = 0.0
     for path in episode_files(rec):
         start, stop, info = _window(path)
+        if start is None or stop is None:  # e.g. the episode begun as collection stopped
+            partial += 1
+            continue
         n += 1
         ok += bool(info.get("success"))
-        if start is not None and stop is not None:
-            seconds += (stop - start) / 1e9
-    return {"episodes": n, "successes": ok, "sim_seconds": round(seconds, 1)}
+        seconds += (stop - start) / 1e9
+    return {"episodes": n, "successes": ok, "sim_seconds": round(seconds, 1), "partial": partial}
 
 
 def _ends(per_episode: list[dict[str, Any]]) -> str:
@@ -221,7 +223,12 @@ def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]
         f"- Demonstrations: {data['episodes']} scripted-operator episodes "
         f"({data['successes']} successful, used for training with "
         f"`episodes={args.train_episodes}`), {data['sim_seconds']} s of sim time; "
-        f"collection wall time {state.wall_s('collect') / 60:.1f} min.",
+        f"collection wall time {state.wall_s('collect') / 60:.1f} min"
+        + (
+            f"; {data['partial']} more file(s) hold an episode cut short (not used)."
+            if data.get("partial")
+            else "."
+        ),  # fmt: skip
         f"- Training: {args.steps} steps per model, same data, batch and schedule; wall time "
         + ", ".join(f"{p} {state.wall_s(f'train/{p}') / 60:.1f} min" for p in presets)
         + ".",
