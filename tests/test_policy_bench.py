@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from services.policy.bench import missed, run_bench
+from services.policy.bench import gap_report, gap_slots, missed, run_bench
 
 
 def test_missed_ticks_count_the_30_hz_slots_without_a_chunk() -> None:
@@ -16,6 +16,16 @@ def test_missed_ticks_count_the_30_hz_slots_without_a_chunk() -> None:
 
 
 @pytest.mark.slow
+def test_gap_slots_are_not_hidden_by_an_extra_chunk() -> None:
+    slot = 1e9 / 30
+    ns = [int(i * slot) for i in range(10)] + [int(13 * slot), int(13.5 * slot), int(14 * slot)]
+    assert missed(ns)[0] == 2  # 15 slots, 13 chunks: the extra one at 13.5 hides a miss
+    assert gap_slots(ns) == 3  # slots 10, 11, 12
+    r = gap_report(ns, [int(8.5 * slot)])
+    assert r["gap_slots"] == 3 and r["gaps_ms_after_request"] == [round(1.5 * slot / 1e6, 1)]
+    assert gap_report(ns, [])["gaps_ms_after_request"] == [None]
+
+
 def test_hot_swaps_refuse_every_bad_checkpoint() -> None:
     r = run_bench("htd", tiny=True, swaps=4, settle_s=0.3, baseline_s=1.0)
     assert r["swaps"] == 4 and r["bad_refused"] == 1 and r["valid_swapped"] == 3

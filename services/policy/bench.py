@@ -145,15 +145,18 @@ def run_bench(preset_name: str = "htd", tiny: bool = False, swaps: int = 10,
             watch.chunk_ns.clear()
             watch.pump(baseline_s)  # the same load without swaps, for comparison
             baseline = missed(watch.chunk_ns)
+            base_chunks = list(watch.chunk_ns)
             watch.chunk_ns.clear()
             load = bus.publisher(m.POLICY_LOAD)
             order = [ck["b"], ck["bad"], ck["a"]]
             ok_ms, bad_ms, bad_refused = [], [], 0
+            request_ns: list[int] = []
             for i in range(swaps):
                 path = order[i % 3]
                 assert watch.status is not None
                 n_swap, n_ref = int(watch.status.swaps), int(watch.status.refused)
                 t0 = time.perf_counter()
+                request_ns.append(time.time_ns())
                 load.put(m.PolicyLoad(path=str(path).encode()), 0)
                 s = watch.wait_status(
                     lambda s, a=n_swap, r=n_ref: int(s.swaps) > a or int(s.refused) > r, 60.0
@@ -174,7 +177,9 @@ def run_bench(preset_name: str = "htd", tiny: bool = False, swaps: int = 10,
             sim.stop.set()
             sim.join(timeout=5)
             r = _report(watch.chunk_ns, swaps, ok_ms, bad_ms, bad_refused, preset_name, tiny)
-            return {**r, "baseline_missed_ticks": baseline[0], "baseline_window_s": baseline[1]}
+            return {**r, **gap_report(watch.chunk_ns, request_ns),
+                    "baseline_missed_ticks": baseline[0], "baseline_window_s": baseline[1],
+                    "baseline_gap_slots": gap_slots(base_chunks)}  # fmt: skip
     finally:
         if proc is not None:
             proc.terminate()
@@ -191,6 +196,27 @@ def missed(chunk_ns: list[int]) -> tuple[int, float]:
         return 0, 0.0
     window_s = (max(chunk_ns) - min(chunk_ns)) / 1e9
     return max(0, round(window_s * 30.0) + 1 - len(chunk_ns)), round(window_s, 2)
+
+
+def gap_slots(chunk_ns: list[int]) -> int:
+    """30 Hz slots inside gaps between consecutive chunks: sum of round(gap * 30) - 1.
+    Unlike `missed`, an extra chunk (a swap runs the new model at once) hides no gap."""
+    t = np.sort(np.asarray(chunk_ns, np.int64))
+    if len(t) < 2:
+        return 0
+    return int(np.maximum(np.round(np.diff(t) / 1e9 * 30.0) - 1, 0).sum())
+
+
+def gap_report(chunk_ns: list[int], request_ns: list[int]) -> dict[str, Any]:
+    """`gap_slots`, and for every gap of 2+ slots the time from the newest load request
+    before it to the gap's start [ms] (a swap's cost shows as gaps soon after requests)."""
+    t = np.sort(np.asarray(chunk_ns, np.int64))
+    req = np.sort(np.asarray(request_ns, np.int64))
+    after = []
+    for i in np.flatnonzero(np.diff(t) / 1e9 * 30.0 >= 1.5):
+        k = np.searchsorted(req, t[i], side="right") - 1
+        after.append(round(float(t[i] - req[k]) / 1e6, 1) if k >= 0 else None)
+    return {"gap_slots": gap_slots(chunk_ns), "gaps_ms_after_request": after}
 
 
 def _report(chunk_ns: list[int], swaps: int, ok_ms: list[float], bad_ms: list[float],
