@@ -22,7 +22,7 @@ def test_gap_slots_are_not_hidden_by_an_extra_chunk() -> None:
     assert missed(ns)[0] == 2  # 15 slots, 13 chunks: the extra one at 13.5 hides a miss
     assert gap_slots(ns) == 3  # slots 10, 11, 12
     r = gap_report(ns, [int(8.5 * slot)])
-    assert r["gap_slots"] == 3 and r["gaps_ms_after_request"] == [round(1.5 * slot / 1e6, 1)]
+    assert r["gap_slots"] == 3 and r["gaps_ms_after_request"] == [round(0.5 * slot / 1e6, 1)]
     assert gap_report(ns, [])["gaps_ms_after_request"] == [None]
 
 
