@@ -184,14 +184,19 @@ def data_summary(rec: Path) -> dict[str, Any]:
 
 
 def _ends(per_episode: list[dict[str, Any]]) -> str:
-    """How the evaluated episodes ended, e.g. "success 3, fallen 15 (median 2.1 s)"."""
-    reasons: dict[str, list[float]] = {}
+    """How the evaluated episodes ended, e.g. "done 3 (median 9.1 s), fallen 15 (...)",
+    with the median episode duration where the eval recorded it."""
+    counts: dict[str, int] = {}
+    durations: dict[str, list[float]] = {}
     for e in per_episode:
-        reasons.setdefault(str(e.get("reason", "?")), []).append(float(e.get("sim_s", 0.0)))
+        r = str(e.get("reason", "?"))
+        counts[r] = counts.get(r, 0) + 1
+        if e.get("duration_s") is not None:
+            durations.setdefault(r, []).append(float(e["duration_s"]))
     parts = []
-    for r, ts in sorted(reasons.items(), key=lambda kv: -len(kv[1])):
-        ts.sort()
-        parts.append(f"{r} {len(ts)} (median {ts[len(ts) // 2]:.1f} s)")
+    for r, n in sorted(counts.items(), key=lambda kv: -kv[1]):
+        ts = sorted(durations.get(r, []))
+        parts.append(f"{r} {n}" + (f" (median {ts[len(ts) // 2]:.1f} s)" if ts else ""))
     return ", ".join(parts) or "–"
 
 

@@ -30,8 +30,10 @@ def _fake_run(calls: list[list[str]], logs: list[Path] | None = None) -> Any:
             stdout.write_text(json.dumps({
                 "task": "insert_t", "checkpoint": preset, "episodes": 2,
                 "success_rate": 0.5, "score_mean": 0.6, "score_sem": 0.1,
-                "per_episode": [{"seed": 1_000_000, "reason": "fallen", "sim_s": 2.0},
-                                {"seed": 1_000_001, "reason": "success", "sim_s": 9.0}],
+                "per_episode": [{"seed": 1_000_000, "reason": "fallen", "sim_s": 2.0,
+                                 "duration_s": 2.0},
+                                {"seed": 1_000_001, "reason": "success", "sim_s": 11.0,
+                                 "duration_s": 9.0}],
             }))  # fmt: skip
 
     return run

@@ -125,6 +125,7 @@ def run_episodes(
     """Run the profile until every seed has finished; returns (results, error)."""
     sup = Supervisor(prof)
     results: list[dict[str, Any]] = []
+    started: dict[int, int] = {}  # episode -> sim_ns of its start event
     error = ""
     with ZenohBus(prof.bus) as bus:
         w = _Watch(bus)
@@ -145,9 +146,12 @@ def run_episodes(
             ev = w.events.recv(timeout=0.2)
             if ev is None or int(ev.seed) != seeds[i]:
                 continue
-            if int(ev.event) == 0 or text(ev.reason) in NOT_COUNTED:
+            if int(ev.event) == 0:
+                started[int(ev.episode)] = ev.sim_ns
                 continue
-            results.append(_result(ev))
+            if text(ev.reason) in NOT_COUNTED:
+                continue
+            results.append(_result(ev, started.get(int(ev.episode))))
             _progress(results[-1], len(results), len(seeds))
             i += 1
             if i < len(seeds) and seeds[i] != seeds[i - 1] + 1:
@@ -157,7 +161,9 @@ def run_episodes(
     return results, error
 
 
-def _result(ev: m.EpisodeEvent) -> dict[str, Any]:
+def _result(ev: m.EpisodeEvent, start_ns: int | None = None) -> dict[str, Any]:
+    """One episode's summary; `sim_s` is the sim clock at its end, `duration_s` the sim
+    time since its start event (None if that was not seen)."""
     return {
         "episode": int(ev.episode),
         "seed": int(ev.seed),
@@ -165,6 +171,7 @@ def _result(ev: m.EpisodeEvent) -> dict[str, Any]:
         "score": round(float(ev.score), 4),
         "reason": text(ev.reason),
         "sim_s": round(ev.sim_ns / 1e9, 3),
+        "duration_s": None if start_ns is None else round((ev.sim_ns - start_ns) / 1e9, 3),
     }
 
 
