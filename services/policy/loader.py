@@ -19,6 +19,7 @@ refusal.
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import json
 import logging
@@ -267,6 +268,7 @@ class BackgroundLoader:
         watch_period_s: float = 1.0,
         dry_run_timeout_s: float = 10.0,
         nice: int = 10,
+        gc_freeze: bool = False,
     ) -> None:
         self.rate_hz = rate_hz
         self.observe = observe
@@ -282,6 +284,7 @@ class BackgroundLoader:
         self._spare_lock = threading.Lock()
         self.seen: set[tuple[str, int, int]] = set()  # watched candidates already tried
         self.nice = nice
+        self.gc_freeze = gc_freeze
         self._thread = threading.Thread(target=self._run, name="policy-loader", daemon=True)
 
     def start(self, skip: str | None = None) -> None:
@@ -366,6 +369,8 @@ class BackgroundLoader:
             log.exception("checkpoint %s: unexpected error", path)
             return refused_result(path, f"{type(e).__name__}: {str(e)[:200]}", t0)
         self.spec = policy.spec
+        if self.gc_freeze:
+            gc.freeze()  # the new model's objects: out of the cyclic GC's full passes
         return LoadResult(path, policy, "", time.monotonic() - t0)
 
     def _wait_observation(self) -> Mapping[str, Message]:

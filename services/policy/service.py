@@ -30,6 +30,7 @@ chunk yet) always runs it.
 
 from __future__ import annotations
 
+import gc
 import logging
 import sys
 import time
@@ -69,7 +70,9 @@ class PolicyConfig(ServiceConfig):
     publish_dream: publish the dreamed future forces on policy/dream. torch_threads:
     intra-op threads (1 is fastest on a shared 2-core machine). spare_actor: build a second
     fast-path actor at start (one more trace, ~2-3 s) that hot swaps refit in place, so no
-    swap traces a model while the policy runs."""
+    swap traces a model while the policy runs. gc_freeze: `gc.freeze()` after start and
+    after each accepted load, so that no full cyclic-GC pass over the models' objects
+    stalls a tick."""
 
     rate_hz: float = 50.0
     infer_hz: float = 30.0
@@ -87,6 +90,7 @@ class PolicyConfig(ServiceConfig):
     dry_run_timeout_s: float = 10.0
     switch_interval_s: float = 0.0005  # sys.setswitchinterval for this process
     spare_actor: bool = True
+    gc_freeze: bool = True
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -148,11 +152,16 @@ class PolicyService(Service[PolicyConfig]):
         spec = self.pending.spec if self.pending else None
         self.loader = BackgroundLoader(
             cfg.infer_hz, self.observation, spec, cfg.watch_dir, cfg.watch_period_s,
-            cfg.dry_run_timeout_s,
+            cfg.dry_run_timeout_s, gc_freeze=cfg.gc_freeze,
         )  # fmt: skip
         if self.pending is not None:  # build the spares now, before any tick depends on us
             spare = HTD(self.pending.config).eval()
             self.loader.recycle(spare, Actor(spare) if cfg.spare_actor else None)
+        if cfg.gc_freeze:
+            # Everything built so far (torch, the models, the bus) lives as long as the
+            # process: moved out of the cyclic GC's reach, a full collection triggered by
+            # the loader's allocations no longer holds the GIL for ~150 ms (measured).
+            gc.freeze()
         self.loader.start(skip=cfg.checkpoint or None)
         if cfg.watch_dir and not Path(cfg.watch_dir).is_dir():
             log.warning("watch_dir %s does not exist (yet); watching for it", cfg.watch_dir)
