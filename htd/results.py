@@ -256,14 +256,26 @@ def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]
 
 
 def _in_parallel(jobs: int, calls: list[tuple[Any, tuple[Any, ...]]]) -> None:
-    """Run `calls` with `jobs` at a time, in order. The first failure (or Ctrl-C) cancels
+    """Run `calls` with `jobs` at a time, in order. The first failure (or Ctrl-C) stops
     the calls not yet started, waits for the running ones, and is raised."""
+    stop = threading.Event()
+
+    def guarded(fn: Any, *a: Any) -> None:
+        if stop.is_set():
+            return
+        try:
+            fn(*a)
+        except BaseException:
+            stop.set()  # before this worker can pick up the next call
+            raise
+
     with ThreadPoolExecutor(max_workers=jobs) as pool:
-        futures = [pool.submit(fn, *a) for fn, a in calls]
+        futures = [pool.submit(guarded, fn, *a) for fn, a in calls]
         try:
             for f in futures:
                 f.result()
         except BaseException:
+            stop.set()
             pool.shutdown(wait=True, cancel_futures=True)
             raise
 
