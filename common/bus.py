@@ -263,8 +263,7 @@ class ZenohSource:
         )
         self._sub = session.declare_subscriber(key, handler)
         self.shm_received = 0  # sampled buffers that arrived in zenoh shared memory
-        self.shm_checked = 0  # large buffers checked for shared memory
-        self._large = 0
+        self._large = 0  # buffers big enough to travel in shared memory
 
     def try_recv(self) -> bytes | None:
         sample = self._sub.try_recv()
@@ -273,10 +272,10 @@ class ZenohSource:
         payload = sample.payload
         data = payload.to_bytes()
         if len(data) >= 3072:
-            # `as_shm` costs ~10 us a call: sample it (the first 8, then 1 in 256)
+            # `as_shm` costs ~10 us a call: check until one has come through shared
+            # memory (at most 1024), then 1 in 256
             self._large += 1
-            if self._large <= 8 or self._large % 256 == 0:
-                self.shm_checked += 1
+            if (self.shm_received == 0 and self._large <= 1024) or self._large % 256 == 0:
                 self.shm_received += _is_shm(payload)
         return data
 

@@ -372,7 +372,6 @@ class Encoder:
             return lay.size
         cls = type(msg)
         dims = msg.dims() if cls.SYMBOLS else ()
-        lay = self._layout
         if self._key != (cls, dims) or lay is None:
             lay = self._prepare(cls, dims)
         HEADER.pack_into(

@@ -19,6 +19,7 @@ Wall times and commands are kept in OUT/state.json.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import platform
 import queue
@@ -82,20 +83,15 @@ def _run(
     shown = ["htd", *cmd[3:]]
     print(f"[results] {stage}: {' '.join(shown)}", file=sys.stderr, flush=True)
     t0 = time.monotonic()
-    if log is not None and stdout is None:
+    if log is not None:
         log.parent.mkdir(parents=True, exist_ok=True)
-        with open(log, "a") as f:
-            rc = subprocess.call(cmd, stdout=f, stderr=f)
-    elif stdout is None:
-        rc = subprocess.call(cmd)
-    else:
-        tmp = stdout.with_suffix(".part")
-        if log is not None:
-            log.parent.mkdir(parents=True, exist_ok=True)
-        with open(tmp, "w") as f, open(log or "/dev/null", "a") as err:
-            rc = subprocess.call(cmd, stdout=f, stderr=err if log is not None else None)
-        if rc == 0:
-            tmp.replace(stdout)
+    with contextlib.ExitStack() as files:
+        err = files.enter_context(open(log, "a")) if log is not None else None
+        part = stdout.with_suffix(".part") if stdout is not None else None
+        out = files.enter_context(open(part, "w")) if part is not None else err
+        rc = subprocess.call(cmd, stdout=out, stderr=err)
+    if part is not None and stdout is not None and rc == 0:
+        part.replace(stdout)
     state.add(stage, shown, time.monotonic() - t0)
     if rc != 0:
         raise SystemExit(f"results: {stage} failed (exit {rc}): {' '.join(shown)}")

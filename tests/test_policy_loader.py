@@ -194,13 +194,15 @@ def test_a_watched_folder_loads_each_new_checkpoint_once(good: Path, tmp_path: P
         shutil.copytree(good, watch / ".staging")  # the trainer's temp folders are skipped
         time.sleep(0.2)
         assert loader.poll() is None
-        shutil.copytree(good, watch / "ckpt_1")
+        # checkpoints appear whole, as the trainer publishes them: staged, then renamed
+        (watch / ".staging").rename(watch / "ckpt_1")
         r = _wait(loader)
         assert r.policy is not None and r.path.endswith("ckpt_1")
-        bad = watch / "ckpt_2"
-        shutil.copytree(good, bad)
-        w = bad / "model.safetensors"
+        staged = watch / ".staging2"
+        shutil.copytree(good, staged)
+        w = staged / "model.safetensors"
         w.write_bytes(w.read_bytes()[:100])
+        staged.rename(watch / "ckpt_2")
         r = _wait(loader)
         assert r.policy is None and r.path.endswith("ckpt_2")
         time.sleep(0.3)

@@ -169,7 +169,7 @@ def read_checkpoint(
     are loaded into it (strictly) instead of building a new model, which is most of the
     Python work of a load (~0.1-0.2 s that would compete with the ticks for the GIL).
     `spare_actor`: an Actor nobody runs; if its config is the checkpoint's, it is refit with
-    the new weights (`Actor.refit`, ~0.2 s) instead of tracing a new one (~2-3 s of CPU)."""
+    the new weights (`Actor.refit`, ~50 ms) instead of tracing a new one (~2-3 s of CPU)."""
     d = resolve(path)
     for name in (CONFIG_FILE, WEIGHTS_FILE):
         if not (d / name).is_file():
