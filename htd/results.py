@@ -137,27 +137,58 @@ def train(args: argparse.Namespace, out: Path, state: State, preset: str) -> Non
 def evaluate(
     args: argparse.Namespace, out: Path, state: State, preset: str, slots: queue.Queue[int]
 ) -> None:
-    """Evaluate one preset. With --eval-jobs > 1, each running eval has a bus of its own
-    (a rendezvous port from `slots`) and its stderr goes to OUT/logs/P.eval.log."""
+    """Evaluate one preset on the seeds OUT/eval/P.json does not hold yet, and merge them
+    in (so 10 evaluated seeds grow to 20 by running the other 10). A file made for another
+    training step is set aside as P.step_N.json and the preset is evaluated afresh. With
+    --eval-jobs > 1, each running eval has a bus of its own (a rendezvous port from `slots`)
+    and its stderr goes to OUT/logs/P.eval.log."""
+    from services.policy.eval import eval_seeds
+
     dest = out / "eval" / f"{preset}.json"
-    if dest.exists():
+    step = run_step(out / "runs" / preset)
+    have = json.loads(dest.read_text()) if dest.exists() else None
+    if have is not None and have.get("step", step) != step:
+        dest.replace(dest.with_name(f"{preset}.step_{have['step']}.json"))
+        have = None
+    done = {e["seed"] for e in have["per_episode"]} if have else set()
+    missing = [s for s in eval_seeds(args.eval_episodes) if s not in done]
+    if not missing:
         return
     dest.parent.mkdir(parents=True, exist_ok=True)
+    part = dest.with_name(f"{preset}.seeds_{missing[0]}-{missing[-1]}.json")
     if args.eval_jobs > 1:
         slot = slots.get()
         try:
             bus = [f"bus.rendezvous=tcp/127.0.0.1:{args.eval_port + slot}"]
-            _eval(args, out, state, preset, dest, bus, out / "logs" / f"{preset}.eval.log")
+            log = out / "logs" / f"{preset}.eval.log"
+            _eval(args, out, state, preset, part, missing, bus, log)
         finally:
             slots.put(slot)
     else:
-        _eval(args, out, state, preset, dest, [], None)
+        _eval(args, out, state, preset, part, missing, [], None)
+    new = json.loads(part.read_text())
+    merged = merge_evals(have, new, step)
+    tmp = dest.with_suffix(".tmp")
+    tmp.write_text(json.dumps(merged))
+    tmp.replace(dest)
+    part.unlink()
+
+
+def merge_evals(have: dict[str, Any] | None, new: dict[str, Any], step: int) -> dict[str, Any]:
+    """One `htd eval` summary from two runs of the same checkpoint on disjoint seeds."""
+    from services.policy.eval import summarize
+
+    episodes = sorted([*(have["per_episode"] if have else []), *new["per_episode"]],
+                      key=lambda e: e["seed"])  # fmt: skip
+    merged = summarize(new["task"], new["checkpoint"], episodes)
+    merged["step"] = step
+    return merged
 
 
 def _eval(args: argparse.Namespace, out: Path, state: State, preset: str, dest: Path,
-          bus: list[str], log: Path | None) -> None:  # fmt: skip
+          seeds: list[int], bus: list[str], log: Path | None) -> None:  # fmt: skip
     cmd = htd("eval", "--task", args.task, "--checkpoint", str(out / "runs" / preset / "latest"),
-              "--episodes", str(args.eval_episodes), "--json",
+              "--episodes", str(len(seeds)), "--seeds", *map(str, seeds), "--json",
               *sum((["--set", s] for s in [*args.eval_set, *bus]), []))  # fmt: skip
     _run(state, f"eval/{preset}", cmd, stdout=dest, log=log)
 
@@ -197,9 +228,11 @@ def _ends(per_episode: list[dict[str, Any]]) -> str:
 
 
 def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]) -> str:
+    from services.policy.eval import eval_seeds, summarize
+
     data = data_summary(out / "recordings")
     rows = []
-    seeds: list[int] = []
+    seeds = eval_seeds(args.eval_episodes)
     for p in presets:
         path = out / "eval" / f"{p}.json"
         paper = PAPER_INSERT_T.get(p, "–")
@@ -207,9 +240,13 @@ def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]
             rows.append(f"| {LABELS.get(p, p)} (`{p}`) | – | – | {paper} | – | – |")
             continue
         s = json.loads(path.read_text())
-        seeds = s.get("seeds", seeds) or [e.get("seed") for e in s.get("per_episode", [])]
+        # the table's seeds only (the file may hold more, from a larger --eval-episodes)
+        eps = [e for e in s.get("per_episode", []) if e.get("seed") in set(seeds)]
+        s = summarize(s["task"], s["checkpoint"], eps)
         rows.append(
-            f"| {LABELS.get(p, p)} (`{p}`) | {s['success_rate']:.2f} "
+            f"| {LABELS.get(p, p)} (`{p}`) | {s['success_rate']:.2f}"
+            + (f" ({len(eps)} of {len(seeds)} seeds)" if len(eps) < len(seeds) else "")
+            + " "
             f"| {s['score_mean']:.3f} ± {s['score_sem']:.3f} | {paper} "
             f"| {run_step(out / 'runs' / p)} | {_ends(s.get('per_episode', []))} |"
         )

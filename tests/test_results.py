@@ -9,6 +9,7 @@ from typing import Any
 import pytest
 
 from htd import results
+from services.policy.eval import summarize
 
 
 def _fake_run(calls: list[list[str]], logs: list[Path] | None = None) -> Any:
@@ -25,16 +26,14 @@ def _fake_run(calls: list[list[str]], logs: list[Path] | None = None) -> Any:
         if log is not None:
             logs.append(log)
         state.add(stage, ["htd", *cmd[3:]], 1.5)
-        if stdout is not None:
-            preset = stdout.stem
-            stdout.write_text(json.dumps({
-                "task": "insert_t", "checkpoint": preset, "episodes": 2,
-                "success_rate": 0.5, "score_mean": 0.6, "score_sem": 0.1,
-                "per_episode": [{"seed": 1_000_000, "reason": "fallen", "sim_s": 2.0,
-                                 "duration_s": 2.0},
-                                {"seed": 1_000_001, "reason": "success", "sim_s": 11.0,
-                                 "duration_s": 9.0}],
-            }))  # fmt: skip
+        if stdout is not None:  # an eval: seed 1_000_000 falls, others succeed
+            seeds = [int(a) for a in cmd[cmd.index("--seeds") + 1 : cmd.index("--json")]]
+            eps = [{"seed": s, "reason": "success", "success": True, "score": 1.0,
+                    "duration_s": 9.0} for s in seeds]  # fmt: skip
+            for e in eps:
+                if e["seed"] == 1_000_000:
+                    e.update(reason="fallen", success=False, score=0.2, duration_s=2.0)
+            stdout.write_text(json.dumps(summarize("insert_t", "ckpt", eps)))
 
     return run
 
@@ -67,16 +66,20 @@ def test_stages_resume_where_their_outputs_stop(tmp_path: Path, monkeypatch: Any
     assert "episodes=success" in train
     assert [e[e.index("--checkpoint") + 1].split("/")[-2] for e in evals] == ["act", "htd"]
     text = doc.read_text()
-    assert "| ACT (vision + proprio) (`act`) | 0.50 | 0.600 ± 0.100 | 0.35 | 40 |" in text
+    assert "| ACT (vision + proprio) (`act`) | 0.50 | 0.600 ± 0.400 | 0.35 | 40 |" in text
     assert "| 40 | fallen 1 (median 2.0 s), success 1 (median 9.0 s) |" in text
     assert "4 successful" in text and "htd eval --task insert_t" in text
-    # everything present: a second run starts nothing and rewrites the same table
+    # everything present: a second run starts nothing but the eval of the model whose
+    # step changed since it was evaluated
     calls.clear()
     (run_dir / "latest").unlink()
     (run_dir / "step_0000080").mkdir()
     (run_dir / "latest").symlink_to("step_0000080")
     for i in range(3, 5):
         (rec / f"ep{i}.mcap").write_bytes(b"")
+    assert results.main(argv) == 0
+    assert [c[:2] for c in calls] == [["eval", "--task"]] and "runs/act/latest" in calls[0][4]
+    calls.clear()
     assert results.main(argv) == 0
     assert calls == []
 
@@ -138,3 +141,41 @@ def test_a_failed_training_stops_the_presets_not_yet_started(
     with pytest.raises(SystemExit, match="train/act failed"):
         results.main(argv)
     assert started == ["train/act"]  # neither later preset was started, nor any eval
+
+
+def test_more_eval_seeds_run_only_the_new_ones_and_merge(tmp_path: Path, monkeypatch: Any) -> None:
+    out = tmp_path / "res"
+    rec = out / "recordings"
+    rec.mkdir(parents=True)
+    (rec / "ep0.mcap").write_bytes(b"")
+    run_dir = out / "runs" / "act"
+    (run_dir / "step_0000010").mkdir(parents=True)
+    (run_dir / "latest").symlink_to("step_0000010")
+    calls: list[list[str]] = []
+    monkeypatch.setattr(results, "_run", _fake_run(calls))
+    monkeypatch.setattr(results, "data_summary", lambda rec: {
+        "episodes": 1, "successes": 1, "sim_seconds": 16.0})  # fmt: skip
+    doc = tmp_path / "r.md"
+    argv = ["--out", str(out), "--demos", "1", "--steps", "10", "--presets", "act",
+            "--doc", str(doc), "--stages", "eval", "report"]  # fmt: skip
+    assert results.main([*argv, "--eval-episodes", "2"]) == 0
+    assert "| 0.50 | 0.600 ± 0.400 |" in doc.read_text()
+    calls.clear()
+    assert results.main([*argv, "--eval-episodes", "4"]) == 0
+    (ev,) = calls
+    assert ev[ev.index("--seeds") + 1 : ev.index("--json")] == ["1000002", "1000003"]
+    merged = json.loads((out / "eval" / "act.json").read_text())
+    assert [e["seed"] for e in merged["per_episode"]] == [1_000_000 + i for i in range(4)]
+    assert merged["episodes"] == 4 and merged["success_rate"] == 0.75 and merged["step"] == 10
+    assert not list((out / "eval").glob("act.seeds_*"))  # the partial file is merged away
+    assert "| 0.75 | 0.800 ± 0.200 |" in doc.read_text()
+    # a smaller table uses its own seeds from the same file, and runs nothing
+    calls.clear()
+    assert results.main([*argv, "--eval-episodes", "2"]) == 0
+    assert calls == [] and "| 0.50 | 0.600 ± 0.400 |" in doc.read_text()
+    # retrained: the old file is set aside, every seed runs again
+    (run_dir / "step_0000020").mkdir()
+    (run_dir / "latest").unlink()
+    (run_dir / "latest").symlink_to("step_0000020")
+    assert results.main([*argv, "--eval-episodes", "2"]) == 0
+    assert len(calls) == 1 and (out / "eval" / "act.step_10.json").exists()

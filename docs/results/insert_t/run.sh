@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # the comparison as run for docs/results.md (resumable: rerun the same command)
-exec .venv/bin/htd results --out results/insert_t --demos 40 --collect-seed 0 --steps 1000 --eval-episodes 10 --jobs 2 --eval-jobs 2 \
+exec .venv/bin/htd results --out results/insert_t --demos 40 --collect-seed 0 --steps 1000 --eval-episodes 20 --jobs 2 --eval-jobs 2 \
   --train-set batch_size=16 --train-set lr=3e-4 --train-set lr_backbone=1e-4 --train-set warmup_steps=100 \
   --train-set cpu_threads=1 --train-set num_workers=1 --train-set val_every=500 --train-set ckpt_every=500 \
   --train-set log_every=50 --train-set progress=false \
