@@ -17,7 +17,8 @@ Each 50 Hz tick:
 4. A slow integrator on the measured torso roll/pitch/yaw and height removes the remaining
    steady-state error (PD sag the model does not predict).
 
-Velocity commands (walking) are handled by `stepping.py` when `walk=True`; see docs/lbc.md.
+Velocity commands are ignored and counted (`velocity_ignored`): this backend does not walk
+(docs/lbc.md says what was tried).
 """
 
 from __future__ import annotations
