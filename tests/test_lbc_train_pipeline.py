@@ -58,6 +58,15 @@ def test_teacher_resumes_from_its_checkpoint(teacher_dir: Path, tmp_path: Path) 
     assert json.loads((tmp_path / "log.jsonl").read_text().splitlines()[0])["it"] == 4
 
 
+def test_a_resumed_teacher_can_restart_its_learning_rate(teacher_dir: Path, tmp_path: Path) -> None:
+    saved = json.loads((teacher_dir / "teacher.json").read_text())["learning_rate"]
+    kept = train_teacher(RunConfig(out=str(tmp_path / "a"), iterations=0,
+                                   resume=str(teacher_dir), env=ENV, ppo=PPOConfig()))  # fmt: skip
+    new = train_teacher(RunConfig(out=str(tmp_path / "b"), iterations=0, resume=str(teacher_dir),
+                                  env=ENV, ppo=PPOConfig(), restart_lr=saved / 3))  # fmt: skip
+    assert kept["learning_rate"] == saved and new["learning_rate"] == saved / 3
+
+
 def test_dagger_student_loads_in_the_rl_backend(teacher_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "student"
     meta = train_student(RunConfig(out=str(out), iterations=2, teacher=str(teacher_dir),

@@ -52,10 +52,13 @@ class RunConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
     ppo: Any = None  # PPOConfig (imported lazily with rsl-rl)
     dagger: DaggerConfig = field(default_factory=DaggerConfig)
+    restart_lr: float = 0.0  # teacher resume: restart the adaptive learning rate here (0: keep)
 
     def __post_init__(self) -> None:
         if self.iterations < 0 or self.save_every < 1 or self.threads < 1:
             raise ValueError("RunConfig: iterations >= 0, save_every >= 1, threads >= 1")
+        if self.restart_lr < 0:
+            raise ValueError("RunConfig: restart_lr >= 0")
 
 
 def _write_json(path: Path, obj: Any) -> None:
@@ -168,7 +171,7 @@ def train_teacher(cfg: RunConfig) -> dict[str, Any]:
         alg.critic.load_state_dict(_teacher_weights(cfg.resume, "critic"))
         opt = torch.load(Path(cfg.resume) / "optimizer.pt", weights_only=True)
         alg.optimizer.load_state_dict(opt)
-        alg.learning_rate = float(prior["learning_rate"])
+        alg.learning_rate = cfg.restart_lr or float(prior["learning_rate"])
         for g in alg.optimizer.param_groups:
             g["lr"] = alg.learning_rate
         env.curriculum.load_state(prior["curriculum"])
