@@ -95,9 +95,13 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--hands", choices=("rigid", "sim"), default="rigid")
     t.add_argument("--threads", type=int, default=1, help="torch CPU threads")
-    t.add_argument("--restart-lr", type=float, default=0.0,
-                   help="teacher --resume: restart the adaptive learning rate at this value "
-                   "(the schedule can settle at its 1e-5 floor); 0 keeps the saved one")
+    t.add_argument(
+        "--restart-lr",
+        type=float,
+        default=0.0,
+        help="teacher --resume: restart the adaptive learning rate at this value "
+        "(the schedule can settle at its 1e-5 floor); 0 keeps the saved one",
+    )
     t.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
