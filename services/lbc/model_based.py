@@ -69,7 +69,7 @@ class ModelBackendConfig:
     # pitch >= govern_pitch [rad] grow linearly from the first value to the second
     govern_h: tuple[float, float] = (0.35, 0.6)
     govern_roll: tuple[float, float] = (0.3, 0.7)
-    govern_pitch: tuple[float, float] = (-0.1, -0.52)
+    govern_pitch: tuple[float, float] = (0.15, -0.52)
 
     def __post_init__(self) -> None:
         if self.dt <= 0 or self.max_joint_vel <= 0:
