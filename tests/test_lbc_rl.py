@@ -88,3 +88,34 @@ def test_wrong_weights_and_missing_files_are_refused(tmp_path: Path) -> None:
         load_student(tmp_path / "ck")
     with pytest.raises(CheckpointError, match="not an LBC checkpoint"):
         load_student(tmp_path / "nothing")
+
+
+def test_the_backend_runs_on_one_torch_thread_by_default() -> None:
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        RLBackend("training/lbc/checkpoints/student")
+        assert torch.get_num_threads() == 1
+        RLBackend("training/lbc/checkpoints/student", threads=0)  # 0: leave it as it is
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_runtime_bench_times_torch_and_matches_its_outputs() -> None:
+    import torch
+
+    from services.lbc.bench_runtime import run_bench
+
+    before = torch.get_num_threads()
+    try:
+        r = run_bench(runs=1, calls=40, block=20)
+    finally:
+        torch.set_num_threads(before)
+    for name in ("torch_no_grad", "torch_inference_mode"):
+        assert r[name]["p50_us"] > 0 and r[name]["p99_us"] >= r[name]["p50_us"]
+        assert r[name]["max_abs_diff"] == 0.0
+    ort = r["onnxruntime"]
+    assert ort is None or ort["max_abs_diff"] < 1e-4

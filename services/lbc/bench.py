@@ -1,4 +1,4 @@
-"""LBC tracking benchmark: `python -m services.lbc.bench --json [--backend model|rl]`.
+"""LBC tracking benchmark: `python -m services.lbc.bench --json [--backend model|rl] [--ranges]`.
 
 Several free-base robots (Physics instances, split over worker processes) run the LBC at
 50 Hz over 200 Hz physics for a fixed number of steps. Commands are drawn uniformly from the
@@ -6,6 +6,8 @@ command ranges (DESIGN §5) and redrawn every `resample_s`; the arms follow smoo
 trajectories (minimum-jerk between random waypoints inside the joint limits). Metrics are
 those of `metrics.py`, averaged over every step and robot (as in the paper); a robot that
 falls is counted, reset and continues.
+
+`--ranges` adds the paper's stable-range sweep (`ranges.py`).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from common import robot
 
 from .backend import Backend, Proprio
 from .commands import HIGH, LOW, Command, sample_command
-from .metrics import METRICS, Accumulator, step_errors
+from .metrics import METRICS, Accumulator, StepErrors, step_errors
 
 STEPS_PER_TICK = 4  # 200 Hz physics / 50 Hz control
 
@@ -77,23 +79,37 @@ def _draw_command(rng: np.random.Generator, velocity: str) -> Command:
     return c._replace(vx=0.0, vy=0.0, wz=0.0) if velocity == "zero" else c
 
 
-def _run_envs(args: BenchArgs) -> dict[str, Any]:
+def _free_base_sim() -> Any:
+    """A fresh free-base Physics (no tactile, no task), as every bench robot uses."""
     from services.sim.model import ModelConfig
     from services.sim.physics import Physics, PhysicsConfig
 
+    return Physics(PhysicsConfig(model=ModelConfig(fixed_base=False, tactile=False), task=None))
+
+
+def _lbc_model(backend: str) -> Any:
+    """The model backend's kinematic model (shared by a worker's robots); None for rl."""
     from .kinematics import build_lbc_model
 
-    lm = build_lbc_model() if args.backend == "model" else None
-    pcfg = PhysicsConfig(model=ModelConfig(fixed_base=False, tactile=False), task=None)
+    return build_lbc_model() if backend == "model" else None
+
+
+def _errors(sim: Any, s: Any, cmd: Command) -> StepErrors:
+    """`step_errors` of the sim's state `s` (a SimState) against `cmd`."""
+    return step_errors(cmd.as_array(), s.base_quat, s.base_lin_vel, s.base_ang_vel,
+                       s.torso_quat, float(sim.data.xpos[sim.index.torso_body, 2]))  # fmt: skip
+
+
+def _run_envs(args: BenchArgs) -> dict[str, Any]:
+    lm = _lbc_model(args.backend)
     acc, settled = Accumulator(), Accumulator()
     falls, t_ctrl, n_ctrl = 0, 0.0, 0
     for env in args.env_ids:
         rng = np.random.default_rng([args.seed, env])
-        sim = Physics(pcfg)
+        sim = _free_base_sim()
         sim.reset(int(rng.integers(1 << 31)))
         lbc = _make_backend(args.backend, args.checkpoint, lm)
         arms = ArmMotion(rng, sim.index.body_ctrl_range[robot.UPPER], args.arm_fraction)
-        torso = sim.index.torso_body
         lbc.reset(Proprio.from_sim(sim.state()))
         cmd = _draw_command(rng, args.velocity)
         since = 0
@@ -114,8 +130,7 @@ def _run_envs(args: BenchArgs) -> dict[str, Any]:
                 sim.reset(int(rng.integers(1 << 31)))
                 lbc.reset(Proprio.from_sim(sim.state()))
                 continue
-            e = step_errors(cmd.as_array(), s.base_quat, s.base_lin_vel, s.base_ang_vel,
-                            s.torso_quat, float(sim.data.xpos[torso, 2]))  # fmt: skip
+            e = _errors(sim, s, cmd)
             acc.add(e)
             since += 1
             if since > 50:  # 1 s after each new command
@@ -187,11 +202,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--velocity", choices=("sample", "zero"), default="sample")
     ap.add_argument("--arm-fraction", type=float, default=0.25)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--ranges", action="store_true", help="add the stable-range sweep")
+    ap.add_argument("--range-step-h", type=float, default=0.025, help="[m]")
+    ap.add_argument("--range-step-angle", type=float, default=0.05, help="[rad]")
+    ap.add_argument("--range-hold-s", type=float, default=2.0, help="each value held [s]")
+    ap.add_argument("--range-window-s", type=float, default=1.0, help="error window [s]")
+    ap.add_argument("--range-tol-h", type=float, default=0.03, help="[m]")
+    ap.add_argument("--range-tol-angle", type=float, default=0.1, help="[rad]")
     a = ap.parse_args(argv)
     if a.backend == "rl" and not a.checkpoint:
         ap.error("--backend rl needs --checkpoint DIR")
     res = run_bench(a.backend, a.envs, a.steps, a.resample_s, a.seed, a.workers, a.checkpoint,
                     a.velocity, a.arm_fraction)  # fmt: skip
+    if a.ranges:
+        from .ranges import sweep_ranges
+
+        res |= sweep_ranges(a.backend, a.checkpoint, a.workers, a.arm_fraction, a.seed,
+                            step_h=a.range_step_h, step_angle=a.range_step_angle,
+                            hold_s=a.range_hold_s, window_s=a.range_window_s,
+                            tol_h=a.range_tol_h, tol_angle=a.range_tol_angle)  # fmt: skip
     if a.json:
         print(json.dumps(res))
     else:

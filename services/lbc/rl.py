@@ -230,9 +230,14 @@ class RLBackend:
 
     name = "rl"
 
-    def __init__(self, checkpoint: str | os.PathLike[str]) -> None:
+    def __init__(self, checkpoint: str | os.PathLike[str], threads: int = 1) -> None:
+        """threads: torch's intra-op threads for this process (a 83k-parameter MLP at batch 1
+        is fastest on one: with torch's default, the core count, a call took ~1.1 ms at p50
+        on the busy 2-core dev machine against ~55 us on one thread, measured once)."""
         import torch
 
+        if threads > 0:
+            torch.set_num_threads(threads)
         self._torch = torch
         self.policy, self.spec = load_student(checkpoint)
         self.checkpoint = str(checkpoint)
@@ -244,7 +249,7 @@ class RLBackend:
 
     def act(self, cmd: Command, p: Proprio) -> np.ndarray:
         obs = self.obs.build(cmd, p)
-        with self._torch.no_grad():
+        with self._torch.inference_mode():
             a = self.policy(self._torch.from_numpy(obs)[None])[0].numpy().astype(np.float64)
         a = np.where(np.isfinite(a), a, 0.0)
         self.obs.push(a)
