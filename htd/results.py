@@ -2,14 +2,17 @@
 
     htd results --out results/insert_t --demos 40 --steps 3000 --eval-episodes 20
 
-Stages, each skipped when its output is already there (so a killed run resumes):
+Stages, each skipped when its output is already there (so a killed run resumes; the
+evaluation per seed):
 
 1. collect: `htd collect` until OUT/recordings holds `--demos` episode files (new
    episodes continue the seeds where the last ones stopped);
 2. train: `htd train --preset P` for every preset on the successful episodes, resumed
    from OUT/runs/P/latest until it reaches `--steps`;
 3. eval: `htd eval` of each OUT/runs/P/latest on the same held-out seeds (evaluation
-   seeds are disjoint from collection seeds), one OUT/eval/P.json each;
+   seeds are disjoint from collection seeds), one OUT/eval/P.json each. Seeds already in
+   P.json are not run again and new ones are merged in; a P.json made at another training
+   step, task or `--eval-set` is moved aside (P.step_N.json, P.other.json) first;
 4. report: the table (success rate, score ± SEM, the paper's real-robot success next to
    it) with the commands, data size, steps and wall times, written to `--doc`.
 
@@ -138,51 +141,86 @@ def evaluate(
     args: argparse.Namespace, out: Path, state: State, preset: str, slots: queue.Queue[int]
 ) -> None:
     """Evaluate one preset on the seeds OUT/eval/P.json does not hold yet, and merge them
-    in (so 10 evaluated seeds grow to 20 by running the other 10). A file made for another
-    training step is set aside as P.step_N.json and the preset is evaluated afresh. With
-    --eval-jobs > 1, each running eval has a bus of its own (a rendezvous port from `slots`)
-    and its stderr goes to OUT/logs/P.eval.log."""
+    in (so 10 evaluated seeds grow to 20 by running the other 10). The file records the
+    training step, task and `--eval-set` it was made with; a file made otherwise (or
+    unreadable) is set aside as P.<why>.json and the preset is evaluated afresh. A finished
+    batch (P.seeds_A-B.json) left by a run killed before the merge is merged, not rerun.
+    With --eval-jobs > 1, each running eval has a bus of its own (a rendezvous port from
+    `slots`) and its stderr goes to OUT/logs/P.eval.log."""
     from services.policy.eval import eval_seeds
 
     dest = out / "eval" / f"{preset}.json"
-    step = run_step(out / "runs" / preset)
-    have = json.loads(dest.read_text()) if dest.exists() else None
-    if have is not None and have.get("step", step) != step:
-        dest.replace(dest.with_name(f"{preset}.step_{have['step']}.json"))
-        have = None
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    made = {"step": run_step(out / "runs" / preset), "task": args.task,
+            "eval_set": sorted(args.eval_set)}  # fmt: skip
+    have = _read_eval(dest, made)
     done = {e["seed"] for e in have["per_episode"]} if have else set()
     missing = [s for s in eval_seeds(args.eval_episodes) if s not in done]
-    if not missing:
+    part = dest.with_name(f"{preset}.seeds_{missing[0]}-{missing[-1]}.json") if missing else None
+    for old in dest.parent.glob(f"{preset}.seeds_*.json"):
+        if old != part:
+            old.unlink()  # a batch of other seeds, from an interrupted run
+    if part is None:
         return
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    part = dest.with_name(f"{preset}.seeds_{missing[0]}-{missing[-1]}.json")
-    if args.eval_jobs > 1:
-        slot = slots.get()
-        try:
-            bus = [f"bus.rendezvous=tcp/127.0.0.1:{args.eval_port + slot}"]
-            log = out / "logs" / f"{preset}.eval.log"
-            _eval(args, out, state, preset, part, missing, bus, log)
-        finally:
-            slots.put(slot)
-    else:
-        _eval(args, out, state, preset, part, missing, [], None)
-    new = json.loads(part.read_text())
-    merged = merge_evals(have, new, step)
+    new = _read_eval(part, {"task": args.task}, set_aside=False)
+    if new is None or sorted(e["seed"] for e in new["per_episode"]) != missing:
+        if args.eval_jobs > 1:
+            slot = slots.get()
+            try:
+                bus = [f"bus.rendezvous=tcp/127.0.0.1:{args.eval_port + slot}"]
+                log = out / "logs" / f"{preset}.eval.log"
+                _eval(args, out, state, preset, part, missing, bus, log)
+            finally:
+                slots.put(slot)
+        else:
+            _eval(args, out, state, preset, part, missing, [], None)
+        new = json.loads(part.read_text())
+    merged = merge_evals(have, new) | made
     tmp = dest.with_suffix(".tmp")
     tmp.write_text(json.dumps(merged))
     tmp.replace(dest)
     part.unlink()
 
 
-def merge_evals(have: dict[str, Any] | None, new: dict[str, Any], step: int) -> dict[str, Any]:
+def _read_eval(path: Path, made: dict[str, Any], set_aside: bool = True) -> dict[str, Any] | None:
+    """The eval file at `path` if it is well formed (per-episode seeds, no seed twice) and
+    was made as `made` says; else None, after moving it aside (P.bad.json, P.step_N.json,
+    P.other.json) with a message, when `set_aside`."""
+    if not path.exists():
+        return None
+    why = ""
+    try:
+        data = json.loads(path.read_text())
+        seeds = [int(e["seed"]) for e in data["per_episode"]]
+        if len(set(seeds)) != len(seeds):
+            why = "bad"
+    except (ValueError, KeyError, TypeError):
+        why = "bad"
+    if not why and "step" in made and data.get("step") != made["step"]:
+        why = f"step_{data.get('step')}"
+    elif not why and any(data.get(k) != v for k, v in made.items() if k != "step"):
+        why = "other"
+    if not why:
+        return dict(data)
+    if set_aside:
+        aside = path.with_name(f"{path.stem}.{why}.json")
+        reason = {"bad": "unreadable, or a seed twice", "other": "another task or --eval-set"}
+        print(f"[results] {path}: {reason.get(why, f'made at training step {why[5:]}')};"
+              f" moved to {aside.name}, evaluating afresh", file=sys.stderr)  # fmt: skip
+        path.replace(aside)
+    return None
+
+
+def merge_evals(have: dict[str, Any] | None, new: dict[str, Any]) -> dict[str, Any]:
     """One `htd eval` summary from two runs of the same checkpoint on disjoint seeds."""
     from services.policy.eval import summarize
 
-    episodes = sorted([*(have["per_episode"] if have else []), *new["per_episode"]],
-                      key=lambda e: e["seed"])  # fmt: skip
-    merged = summarize(new["task"], new["checkpoint"], episodes)
-    merged["step"] = step
-    return merged
+    old = have["per_episode"] if have else []
+    both = {e["seed"] for e in old} & {e["seed"] for e in new["per_episode"]}
+    if both:
+        raise ValueError(f"merge_evals: seeds {sorted(both)} are in both")
+    episodes = sorted([*old, *new["per_episode"]], key=lambda e: e["seed"])
+    return summarize(new["task"], new["checkpoint"], episodes)
 
 
 def _eval(args: argparse.Namespace, out: Path, state: State, preset: str, dest: Path,
@@ -233,22 +271,28 @@ def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]
     data = data_summary(out / "recordings")
     rows = []
     seeds = eval_seeds(args.eval_episodes)
+    want = set(seeds)
     for p in presets:
         path = out / "eval" / f"{p}.json"
         paper = PAPER_INSERT_T.get(p, "–")
         if not path.exists():
             rows.append(f"| {LABELS.get(p, p)} (`{p}`) | – | – | {paper} | – | – |")
             continue
-        s = json.loads(path.read_text())
+        raw = json.loads(path.read_text())
         # the table's seeds only (the file may hold more, from a larger --eval-episodes)
-        eps = [e for e in s.get("per_episode", []) if e.get("seed") in set(seeds)]
-        s = summarize(s["task"], s["checkpoint"], eps)
+        by_seed = {e.get("seed"): e for e in raw.get("per_episode", []) if e.get("seed") in want}
+        if not by_seed:
+            rows.append(f"| {LABELS.get(p, p)} (`{p}`) | – | – | {paper} | – | – |")
+            continue
+        s = summarize(raw["task"], raw["checkpoint"], list(by_seed.values()))
+        step, now = raw.get("step"), run_step(out / "runs" / p)
         rows.append(
             f"| {LABELS.get(p, p)} (`{p}`) | {s['success_rate']:.2f}"
-            + (f" ({len(eps)} of {len(seeds)} seeds)" if len(eps) < len(seeds) else "")
+            + (f" ({len(by_seed)} of {len(seeds)} seeds)" if len(by_seed) < len(seeds) else "")
             + " "
             f"| {s['score_mean']:.3f} ± {s['score_sem']:.3f} | {paper} "
-            f"| {run_step(out / 'runs' / p)} | {_ends(s.get('per_episode', []))} |"
+            f"| {step}{'' if step == now else f' (run now at {now})'} "
+            f"| {_ends(s['per_episode'])} |"
         )
     lines = [
         "# Results: the paper's comparison in simulation (insert_t)",
@@ -350,7 +394,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stages", nargs="+", default=["collect", "train", "eval", "report"],
                     choices=("collect", "train", "eval", "report"))  # fmt: skip
     args = ap.parse_args(argv)
-    for name in ("jobs", "eval_jobs"):
+    for name in ("jobs", "eval_jobs", "eval_episodes"):
         if getattr(args, name) < 1:
             ap.error(f"--{name.replace('_', '-')}: {getattr(args, name)}; must be at least 1")
     out = Path(args.out)

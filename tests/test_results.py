@@ -179,3 +179,72 @@ def test_more_eval_seeds_run_only_the_new_ones_and_merge(tmp_path: Path, monkeyp
     (run_dir / "latest").symlink_to("step_0000020")
     assert results.main([*argv, "--eval-episodes", "2"]) == 0
     assert len(calls) == 1 and (out / "eval" / "act.step_10.json").exists()
+    redone = json.loads((out / "eval" / "act.json").read_text())
+    assert redone["step"] == 20 and [e["seed"] for e in redone["per_episode"]] == [
+        1_000_000, 1_000_001]  # fmt: skip
+    # another --eval-set: set aside as well
+    calls.clear()
+    assert (
+        results.main([*argv, "--eval-episodes", "2", "--eval-set", "policy.execution=newest"]) == 0
+    )
+    assert len(calls) == 1 and (out / "eval" / "act.other.json").exists()
+
+
+def _eval_setup(tmp_path: Path, monkeypatch: Any) -> tuple[Path, list[str], list[list[str]]]:
+    out = tmp_path / "res"
+    (out / "recordings").mkdir(parents=True)
+    (out / "recordings" / "ep0.mcap").write_bytes(b"")
+    run_dir = out / "runs" / "act"
+    (run_dir / "step_0000010").mkdir(parents=True)
+    (run_dir / "latest").symlink_to("step_0000010")
+    calls: list[list[str]] = []
+    monkeypatch.setattr(results, "_run", _fake_run(calls))
+    monkeypatch.setattr(results, "data_summary", lambda rec: {
+        "episodes": 1, "successes": 1, "sim_seconds": 16.0})  # fmt: skip
+    argv = ["--out", str(out), "--demos", "1", "--steps", "10", "--presets", "act",
+            "--doc", str(tmp_path / "r.md"), "--stages", "eval", "report"]  # fmt: skip
+    return out, argv, calls
+
+
+def test_a_finished_batch_left_by_a_killed_run_is_merged_not_rerun(
+    tmp_path: Path, monkeypatch: Any
+) -> None:
+    out, argv, calls = _eval_setup(tmp_path, monkeypatch)
+    ev = out / "eval"
+    ev.mkdir()
+    eps = [{"seed": 1_000_000 + i, "success": True, "score": 1.0, "reason": "done"}
+           for i in range(2)]  # fmt: skip
+    (ev / "act.seeds_1000000-1000001.json").write_text(json.dumps(
+        summarize("insert_t", "ckpt", eps)))  # fmt: skip
+    (ev / "act.seeds_1000005-1000009.json").write_text("{}")  # another run's batch
+    assert results.main([*argv, "--eval-episodes", "2"]) == 0
+    assert calls == []
+    merged = json.loads((ev / "act.json").read_text())
+    assert merged["success_rate"] == 1.0 and merged["step"] == 10
+    assert merged["eval_set"] == [] and merged["task"] == "insert_t"
+    assert sorted(x.name for x in ev.iterdir()) == ["act.json"]
+
+
+def test_a_malformed_eval_file_is_set_aside_and_a_short_one_is_flagged(
+    tmp_path: Path, monkeypatch: Any
+) -> None:
+    out, argv, calls = _eval_setup(tmp_path, monkeypatch)
+    ev = out / "eval"
+    ev.mkdir()
+    twice = [{"seed": 1_000_000, "success": True, "score": 1.0}] * 2
+    (ev / "act.json").write_text(json.dumps({"per_episode": twice, "step": 10}))
+    assert results.main([*argv, "--eval-episodes", "2"]) == 0
+    assert (ev / "act.bad.json").exists() and len(calls) == 1
+    # the report of a file that lacks some of the table's seeds says so
+    calls.clear()
+    doc = tmp_path / "r.md"
+    assert results.main([*argv, "--eval-episodes", "3", "--stages", "report"]) == 0
+    assert calls == [] and "| 0.50 (2 of 3 seeds) | 0.600 ± 0.400 |" in doc.read_text()
+    with pytest.raises(SystemExit):
+        results.main([*argv, "--eval-episodes", "0"])
+
+
+def test_merging_overlapping_seeds_is_refused() -> None:
+    a = summarize("insert_t", "c", [{"seed": 1, "success": True, "score": 1.0}])
+    with pytest.raises(ValueError, match=r"seeds \[1\]"):
+        results.merge_evals(a, a)
