@@ -98,8 +98,9 @@ def test_the_backend_runs_on_one_torch_thread_by_default() -> None:
         torch.set_num_threads(2)
         RLBackend("training/lbc/checkpoints/student")
         assert torch.get_num_threads() == 1
+        torch.set_num_threads(2)
         RLBackend("training/lbc/checkpoints/student", threads=0)  # 0: leave it as it is
-        assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
 
@@ -116,6 +117,6 @@ def test_runtime_bench_times_torch_and_matches_its_outputs() -> None:
         torch.set_num_threads(before)
     for name in ("torch_no_grad", "torch_inference_mode"):
         assert r[name]["p50_us"] > 0 and r[name]["p99_us"] >= r[name]["p50_us"]
-        assert r[name]["max_abs_diff"] == 0.0
+    assert r["torch_inference_mode"]["max_abs_diff"] == 0.0  # the same numbers as no_grad
     ort = r["onnxruntime"]
     assert ort is None or ort["max_abs_diff"] < 1e-4

@@ -67,6 +67,14 @@ def test_a_resumed_teacher_can_restart_its_learning_rate(teacher_dir: Path, tmp_
     assert kept["learning_rate"] == saved and new["learning_rate"] == saved / 3
 
 
+def test_restart_lr_is_refused_where_it_would_be_ignored(tmp_path: Path) -> None:
+    with pytest.raises(SystemExit, match="only with --stage teacher --resume"):
+        cli.main(["train", "--stage", "teacher", "--out", str(tmp_path), "--restart-lr", "1e-4"])
+    with pytest.raises(SystemExit, match="only with --stage teacher --resume"):
+        cli.main(["train", "--stage", "student", "--teacher", str(tmp_path), "--out",
+              str(tmp_path / "s"), "--resume", str(tmp_path), "--restart-lr", "1e-4"])  # fmt: skip
+
+
 def test_dagger_student_loads_in_the_rl_backend(teacher_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "student"
     meta = train_student(RunConfig(out=str(out), iterations=2, teacher=str(teacher_dir),

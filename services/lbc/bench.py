@@ -212,6 +212,12 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     if a.backend == "rl" and not a.checkpoint:
         ap.error("--backend rl needs --checkpoint DIR")
+    for name in ("range_step_h", "range_step_angle", "range_tol_h", "range_tol_angle"):
+        if getattr(a, name) <= 0:
+            ap.error(f"--{name.replace('_', '-')}: {getattr(a, name)}; must be > 0")
+    if not 0.02 <= a.range_window_s <= a.range_hold_s:
+        ap.error(f"--range-window-s: {a.range_window_s}; must be in [0.02, --range-hold-s "
+                 f"= {a.range_hold_s}] (one 50 Hz tick at least)")  # fmt: skip
     res = run_bench(a.backend, a.envs, a.steps, a.resample_s, a.seed, a.workers, a.checkpoint,
                     a.velocity, a.arm_fraction)  # fmt: skip
     if a.ranges:

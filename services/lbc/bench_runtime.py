@@ -12,7 +12,9 @@ alike. Reported per runtime: wall time per call p50/p99 pooled over the rounds, 
 each round, and `cpu_us`, this thread's CPU time per call (mean; it does not count time
 the thread waited for a core, so it is the steadier number on a busy machine).
 `max_abs_diff` compares each runtime's actions with torch no_grad on 256 random
-observations. onnxruntime is not a dependency: without it "onnxruntime" is null.
+observations; `onnx_over_torch` divides onnxruntime's figures by torch `inference_mode`'s.
+onnxruntime is not a dependency: without it (or without `policy.onnx`) "onnxruntime" is
+null.
 """
 
 from __future__ import annotations
@@ -55,6 +57,8 @@ def onnx_call(checkpoint: str) -> Call | None:
     try:
         import onnxruntime as ort
     except ImportError:
+        return None
+    if not (Path(checkpoint) / "policy.onnx").exists():
         return None
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
@@ -124,7 +128,7 @@ def run_bench(checkpoint: str = DEFAULT_CHECKPOINT, runs: int = 5, calls: int = 
             "max_abs_diff": float(diff),
         }
     if ort_fn is not None:
-        o, t = out["onnxruntime"], out["torch_no_grad"]
+        o, t = out["onnxruntime"], out["torch_inference_mode"]  # what rl.RLBackend runs
         out["onnx_over_torch"] = {k: round(o[k] / t[k], 3) for k in ("p50_us", "cpu_us")}
     return out
 

@@ -251,8 +251,9 @@ class ModelBasedLBC:
         self.i_rot = i_rot * min(1.0, c.i_angle_max / max(n, 1e-9))
 
     def _govern(self, want: np.ndarray) -> np.ndarray:
-        """Narrow roll and backward pitch at low heights, where the full range tips the robot
-        over (the ankle range no longer lets the COM follow); counted in `governed`."""
+        """Narrow roll and raise the pitch's lower bound at low heights (to +0.15 rad, a
+        forward lean, at 0.35 m), where the full range tips the robot over (the ankle range
+        no longer lets the COM follow); counted in `governed`."""
         c = self.cfg
         s = float(np.clip((want[0] - c.govern_h[0]) / (c.govern_h[1] - c.govern_h[0]), 0, 1))
         roll_max = c.govern_roll[0] + s * (c.govern_roll[1] - c.govern_roll[0])

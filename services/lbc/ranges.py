@@ -174,6 +174,12 @@ def sweep_ranges(
     bad = [d for d in dims if d not in SWEEP_DIMS]
     if bad:
         raise ValueError(f"sweep dims {bad}; valid: {', '.join(SWEEP_DIMS)}")
+    for d in dims:
+        nominal = getattr(NEUTRAL, SWEEP_DIMS[d][0])
+        if not lim[d][0] < nominal < lim[d][1]:
+            raise ValueError(
+                f"sweep limits {d}: {lim[d]}; must be (lo, hi) with lo < {nominal} < hi"
+            )
     if not 0 < window_s <= hold_s:
         raise ValueError(f"window_s {window_s} must be in (0, hold_s = {hold_s}]")
     jobs = [SweepArgs(backend, checkpoint, d, lim[d][i], step_h if d == "h" else step_angle,

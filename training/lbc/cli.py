@@ -73,6 +73,8 @@ def build_config(a: argparse.Namespace) -> RunConfig:
         else:
             valid = ", ".join(("env", *_ENV_SECTIONS, "ppo", "dagger"))
             raise SystemExit(f"--set {item!r}: unknown section {section!r}; valid: {valid}")
+    if a.restart_lr and (a.stage != "teacher" or not a.resume):
+        raise SystemExit(f"--restart-lr {a.restart_lr}: only with --stage teacher --resume DIR")
     return RunConfig(out=a.out, iterations=a.iterations, resume=a.resume or "",
                      teacher=a.teacher or "", minutes=a.minutes, save_every=a.save_every,
                      threads=a.threads, env=env, ppo=ppo, dagger=dagger,
