@@ -144,20 +144,9 @@ def test_a_failed_training_stops_the_presets_not_yet_started(
 
 
 def test_more_eval_seeds_run_only_the_new_ones_and_merge(tmp_path: Path, monkeypatch: Any) -> None:
-    out = tmp_path / "res"
-    rec = out / "recordings"
-    rec.mkdir(parents=True)
-    (rec / "ep0.mcap").write_bytes(b"")
+    out, argv, calls = _eval_setup(tmp_path, monkeypatch)
     run_dir = out / "runs" / "act"
-    (run_dir / "step_0000010").mkdir(parents=True)
-    (run_dir / "latest").symlink_to("step_0000010")
-    calls: list[list[str]] = []
-    monkeypatch.setattr(results, "_run", _fake_run(calls))
-    monkeypatch.setattr(results, "data_summary", lambda rec: {
-        "episodes": 1, "successes": 1, "sim_seconds": 16.0})  # fmt: skip
     doc = tmp_path / "r.md"
-    argv = ["--out", str(out), "--demos", "1", "--steps", "10", "--presets", "act",
-            "--doc", str(doc), "--stages", "eval", "report"]  # fmt: skip
     assert results.main([*argv, "--eval-episodes", "2"]) == 0
     assert "| 0.50 | 0.600 ± 0.400 |" in doc.read_text()
     calls.clear()

@@ -64,7 +64,7 @@ class ArmMotion:
         return self.a + (self.b - self.a) * (10 * s**3 - 15 * s**4 + 6 * s**5)
 
 
-def _make_backend(name: str, checkpoint: str, lm: Any) -> Backend:
+def make_backend(name: str, checkpoint: str, lm: Any) -> Backend:
     if name == "rl":
         from .rl import RLBackend
 
@@ -79,7 +79,7 @@ def _draw_command(rng: np.random.Generator, velocity: str) -> Command:
     return c._replace(vx=0.0, vy=0.0, wz=0.0) if velocity == "zero" else c
 
 
-def _free_base_sim() -> Any:
+def free_base_sim() -> Any:
     """A fresh free-base Physics (no tactile, no task), as every bench robot uses."""
     from services.sim.model import ModelConfig
     from services.sim.physics import Physics, PhysicsConfig
@@ -87,28 +87,28 @@ def _free_base_sim() -> Any:
     return Physics(PhysicsConfig(model=ModelConfig(fixed_base=False, tactile=False), task=None))
 
 
-def _lbc_model(backend: str) -> Any:
+def lbc_model(backend: str) -> Any:
     """The model backend's kinematic model (shared by a worker's robots); None for rl."""
     from .kinematics import build_lbc_model
 
     return build_lbc_model() if backend == "model" else None
 
 
-def _errors(sim: Any, s: Any, cmd: Command) -> StepErrors:
+def sim_errors(sim: Any, s: Any, cmd: Command) -> StepErrors:
     """`step_errors` of the sim's state `s` (a SimState) against `cmd`."""
     return step_errors(cmd.as_array(), s.base_quat, s.base_lin_vel, s.base_ang_vel,
                        s.torso_quat, float(sim.data.xpos[sim.index.torso_body, 2]))  # fmt: skip
 
 
 def _run_envs(args: BenchArgs) -> dict[str, Any]:
-    lm = _lbc_model(args.backend)
+    lm = lbc_model(args.backend)
     acc, settled = Accumulator(), Accumulator()
     falls, t_ctrl, n_ctrl = 0, 0.0, 0
     for env in args.env_ids:
         rng = np.random.default_rng([args.seed, env])
-        sim = _free_base_sim()
+        sim = free_base_sim()
         sim.reset(int(rng.integers(1 << 31)))
-        lbc = _make_backend(args.backend, args.checkpoint, lm)
+        lbc = make_backend(args.backend, args.checkpoint, lm)
         arms = ArmMotion(rng, sim.index.body_ctrl_range[robot.UPPER], args.arm_fraction)
         lbc.reset(Proprio.from_sim(sim.state()))
         cmd = _draw_command(rng, args.velocity)
@@ -130,7 +130,7 @@ def _run_envs(args: BenchArgs) -> dict[str, Any]:
                 sim.reset(int(rng.integers(1 << 31)))
                 lbc.reset(Proprio.from_sim(sim.state()))
                 continue
-            e = _errors(sim, s, cmd)
+            e = sim_errors(sim, s, cmd)
             acc.add(e)
             since += 1
             if since > 50:  # 1 s after each new command

@@ -28,7 +28,7 @@ import numpy as np
 from common import robot
 
 from .backend import Proprio
-from .bench import STEPS_PER_TICK, ArmMotion, _errors, _free_base_sim, _lbc_model, _make_backend
+from .bench import STEPS_PER_TICK, ArmMotion, free_base_sim, lbc_model, make_backend, sim_errors
 from .commands import NEUTRAL
 from .metrics import METRICS, torso_rpy
 
@@ -110,9 +110,9 @@ def _sweep_one(a: SweepArgs) -> list[Hold]:
     m = METRICS.index(metric)
     nominal = getattr(NEUTRAL, field)
     rng = np.random.default_rng([a.seed, *map(ord, a.dim), int(a.limit > nominal)])
-    sim = _free_base_sim()
+    sim = free_base_sim()
     sim.reset(int(rng.integers(1 << 31)))
-    lbc = _make_backend(a.backend, a.checkpoint, _lbc_model(a.backend))
+    lbc = make_backend(a.backend, a.checkpoint, lbc_model(a.backend))
     arms = ArmMotion(rng, sim.index.body_ctrl_range[robot.UPPER], a.arm_fraction)
     lbc.reset(Proprio.from_sim(sim.state()))
     ticks, window = round(a.hold_s * 50), max(1, round(a.window_s * 50))
@@ -134,7 +134,7 @@ def _sweep_one(a: SweepArgs) -> list[Hold]:
                 fell = "unhealthy" if not s.healthy else "fall"
                 break
             if i >= ticks - window:
-                errs.append(_errors(sim, s, cmd)[m])
+                errs.append(sim_errors(sim, s, cmd)[m])
                 seen.append(_measured(sim, s, a.dim))
         holds.append(judge_hold(v, errs, fell, a.tol, float(np.mean(seen)) if seen else None))
         if not holds[-1].ok:
