@@ -119,4 +119,53 @@ def test_runtime_bench_times_torch_and_matches_its_outputs() -> None:
         assert r[name]["p50_us"] > 0 and r[name]["p99_us"] >= r[name]["p50_us"]
     assert r["torch_inference_mode"]["max_abs_diff"] == 0.0  # the same numbers as no_grad
     ort = r["onnxruntime"]
-    assert ort is None or ort["max_abs_diff"] < 1e-4
+    assert ort is not None and ort["max_abs_diff"] < 1e-4  # onnxruntime is a dependency
+
+
+def _with_onnx(tmp_path: Path) -> tuple[Path, torch.nn.Module]:
+    from training.lbc.train import export_onnx
+
+    pol = make_policy([32, 32])
+    d = save_student(tmp_path / "ck", pol, [32, 32])
+    assert export_onnx(pol, d / "policy.onnx")
+    return d, pol
+
+
+def test_auto_runtime_runs_the_onnx_graph_with_the_weights_actions(tmp_path: Path) -> None:
+    d, pol = _with_onnx(tmp_path)
+    onnx_be, torch_be = RLBackend(d), RLBackend(d, runtime="torch")
+    assert onnx_be.runtime == "onnx" and torch_be.runtime == "torch"
+    assert "rl (onnx)" in onnx_be.detail()
+    rng = np.random.default_rng(1)
+    p = proprio()
+    onnx_be.reset(p)
+    torch_be.reset(p)
+    for _ in range(5):  # the history and last action evolve identically
+        cmd = NEUTRAL._replace(vx=float(rng.uniform(-0.5, 0.5)))
+        np.testing.assert_allclose(onnx_be.act(cmd, p), torch_be.act(cmd, p), atol=1e-5)
+
+
+def test_onnx_that_disagrees_with_the_weights_is_refused_or_skipped(tmp_path: Path) -> None:
+    from safetensors.torch import save_file
+
+    d, pol = _with_onnx(tmp_path)
+    other = make_policy([32, 32])  # new weights, the old policy.onnx left behind
+    save_file({k: v.contiguous() for k, v in other.state_dict().items()},
+              str(d / "model.safetensors"))  # fmt: skip
+    with pytest.raises(CheckpointError, match="policy.onnx does not match model.safetensors"):
+        RLBackend(d, runtime="onnx")
+    assert RLBackend(d).runtime == "torch"  # auto: the weights, in torch
+    (d / "policy.onnx").unlink()
+    assert RLBackend(d).runtime == "torch"
+    with pytest.raises(CheckpointError, match="runtime 'onnx': no policy.onnx"):
+        RLBackend(d, runtime="onnx")
+    (d / "policy.onnx").write_bytes(b"not onnx")
+    with pytest.raises(CheckpointError, match="ONNX Runtime cannot load it"):
+        RLBackend(d, runtime="onnx")
+    with pytest.raises(CheckpointError, match="runtime 'tensorrt'; valid: auto, onnx, torch"):
+        RLBackend(d, runtime="tensorrt")
+
+
+def test_the_shipped_student_runs_on_onnx_runtime_by_default() -> None:
+    be = RLBackend("training/lbc/checkpoints/student")
+    assert be.runtime == "onnx"

@@ -103,6 +103,8 @@ def test_config_is_checked() -> None:
         LBCConfig(backend="rl")
     with pytest.raises(ConfigError, match="valid: 'model', 'rl'"):
         LBCConfig(backend="nn")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="runtime: 'trt'; valid: 'auto', 'onnx', 'torch'"):
+        LBCConfig(runtime="trt")  # type: ignore[arg-type]
 
 
 def test_model_backend_closed_loop_stays_up(sim: Physics) -> None:

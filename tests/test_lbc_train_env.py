@@ -33,7 +33,7 @@ def proprio(env: LBCEnv, i: int) -> Proprio:
     rot = spatial.quat_to_mat(q[None, 3:7])[0]
     return Proprio(q=q[env.body_qpos], dq=v[env.body_dof], base_pos=q[0:3], base_quat=q[3:7],
                    base_lin_vel=v[0:3], base_ang_vel=v[3:6], gravity=rot.T @ [0.0, 0.0, -1.0],
-                   torso_quat=env.xquat[i, 1])  # fmt: skip
+                   torso_quat=env.physics.xquat[i, 1])  # fmt: skip
 
 
 def test_observation_groups_follow_the_contracts(model) -> None:  # type: ignore[no-untyped-def]
@@ -77,7 +77,7 @@ def test_student_obs_equals_the_deployed_obs_builder(model) -> None:  # type: ig
 def test_fallen_rule_terminates_with_the_penalty(model) -> None:  # type: ignore[no-untyped-def]
     env = LBCEnv(EnvConfig(num_envs=2, randomization=NO_RAND), model)
     env.reset()
-    d = env.datas[0]
+    d = env.physics.datas[0]
     d.qpos[3:7] = [np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0]  # lying on its side
     d.qpos[2] = 0.5
     _, reward, done, info = env.step(np.zeros((2, 15)))
@@ -105,10 +105,12 @@ def test_randomization_per_robot_on_one_model(model) -> None:  # type: ignore[no
     assert np.all((r.friction >= c.friction[0]) & (r.friction <= c.friction[1]))
     assert np.all(np.abs(r.mass_delta) <= 5.0) and len(set(r.mass_delta.tolist())) == 4
     nominal = r.nominal["mass"]
-    r.apply(2)
+    env.physics._apply(2)  # robot 2's row into the shared model, as before it steps
     assert model.body_mass[env.pelvis] == pytest.approx(nominal + r.mass_delta[2])
     assert model.geom_friction[0, 0] == pytest.approx(r.friction[2])
     np.testing.assert_allclose(model.actuator_gainprm[env.lower_act, 0], r.kp[2])
+    np.testing.assert_allclose(model.actuator_biasprm[env.lower_act, 1:3], -np.stack(
+        [r.kp[2], r.kd[2]], axis=1))  # fmt: skip
     obs, *_ = env.step(np.zeros((4, 15)))
     assert not np.array_equal(obs["policy"], obs["critic"])  # observation noise
     noise = obs["policy"][:, 13:28] - obs["critic"][:, 13:28]
@@ -174,7 +176,7 @@ def test_config_validation() -> None:
 def test_undesired_contacts_count_the_floor_not_self_contacts(model) -> None:  # type: ignore[no-untyped-def]
     env = LBCEnv(EnvConfig(num_envs=1, randomization=NO_RAND), model)
     env.reset()
-    d = env.datas[0]
+    d = env.physics.datas[0]
     d.qpos[3:7] = [np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0]  # on its side, on the floor
     d.qpos[2] = 0.15
     _, _, _, info = env.step(np.zeros((1, 15)))

@@ -4,7 +4,7 @@
 
 Times one call per 50 Hz tick, observation (1, 160) float32 in, (15,) float64 out, on one
 thread: torch with `torch.set_num_threads(1)` under `inference_mode` (what rl.py does) and
-under `no_grad`, and, when `onnxruntime` can be imported, an `InferenceSession` on the
+under `no_grad`, and an ONNX Runtime `InferenceSession` (as `rl.RLBackend` runs it) on the
 checkpoint's `policy.onnx` (1 intra-op and 1 inter-op thread, CPU provider, all graph
 optimisations). The runtimes take turns in blocks of `block` calls (the order rotated
 every block), `runs` rounds of `calls` calls each, so load from other processes hits them
@@ -13,8 +13,7 @@ each round, and `cpu_us`, this thread's CPU time per call (mean; it does not cou
 the thread waited for a core, so it is the steadier number on a busy machine).
 `max_abs_diff` compares each runtime's actions with torch no_grad on 256 random
 observations; `onnx_over_torch` divides onnxruntime's figures by torch `inference_mode`'s.
-onnxruntime is not a dependency: without it (or without `policy.onnx`) "onnxruntime" is
-null.
+Without `policy.onnx` in the checkpoint "onnxruntime" is null.
 """
 
 from __future__ import annotations
@@ -23,7 +22,6 @@ import argparse
 import json
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -53,19 +51,13 @@ def torch_calls(checkpoint: str) -> dict[str, Call]:
 
 
 def onnx_call(checkpoint: str) -> Call | None:
-    """An onnxruntime session on `policy.onnx`, one thread; None without onnxruntime."""
-    try:
-        import onnxruntime as ort
-    except ImportError:
+    """An onnxruntime session on `policy.onnx`, one thread (as `rl.RLBackend` runs it);
+    None without the file."""
+    from .rl import onnx_session
+
+    sess = onnx_session(checkpoint, threads=1)
+    if sess is None:
         return None
-    if not (Path(checkpoint) / "policy.onnx").exists():
-        return None
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = 1
-    opts.inter_op_num_threads = 1
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    sess = ort.InferenceSession(str(Path(checkpoint) / "policy.onnx"), opts,
-                                providers=["CPUExecutionProvider"])  # fmt: skip
     run = sess.run
 
     def call(obs: np.ndarray) -> np.ndarray:

@@ -21,11 +21,20 @@ Observation (student, 160 = 58 + 2 x 51), float32, blocks in this order:
 
 each block multiplied by its `obs_scale` from the spec. Action (15): a, target =
 default + action_scale * a, in BODY_JOINTS[LOWER] order.
+
+Runtime (`RLBackend(runtime=...)`): "onnx" runs the checkpoint's `policy.onnx` (written by
+training next to the weights) in ONNX Runtime, "torch" runs the weights in PyTorch, "auto"
+(default) takes ONNX Runtime when the checkpoint has `policy.onnx`, since it is the faster
+of the two here (`python -m services.lbc.bench_runtime`: ~12 against ~50 us a call at batch
+1 on one thread). The weights and spec are validated either way, and the ONNX graph must
+give the weights' actions (to `ONNX_TOL` on probe observations); an ONNX file that does not is
+refused under "onnx" and skipped, with a warning, under "auto".
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 from collections import deque
 from pathlib import Path
@@ -44,6 +53,12 @@ if TYPE_CHECKING:
 FORMAT: Final = "htd-lbc/1"
 WEIGHTS_FILE: Final = "model.safetensors"
 CONFIG_FILE: Final = "config.json"
+ONNX_FILE: Final = "policy.onnx"
+RUNTIMES: Final = ("auto", "onnx", "torch")
+#: largest |action| difference allowed between policy.onnx and the weights (float32 graph
+#: optimisations give ~4e-5 on the shipped student; other weights give ~0.1 and more)
+ONNX_TOL: Final = 1e-3
+log = logging.getLogger(__name__)
 PROPRIO_BLOCKS: Final = (("ang_vel", 3), ("gravity", 3), ("q", 15), ("dq", 15), ("action", 15))
 OBS_BLOCKS: Final = (
     ("ang_vel", 3), ("gravity", 3), ("command", 7), ("q", 15), ("dq", 15), ("action", 15),
@@ -184,6 +199,42 @@ def load_student(directory: str | os.PathLike[str]) -> tuple[torch.nn.Module, di
     return policy.eval(), meta["spec"]
 
 
+def onnx_session(directory: str | os.PathLike[str], threads: int = 1) -> Any | None:
+    """An ONNX Runtime session on the checkpoint's policy.onnx (CPU, `threads` intra-op and 1
+    inter-op thread, all graph optimisations); None when the file is missing. Raises
+    CheckpointError when the file does not load."""
+    path = Path(directory) / ONNX_FILE
+    if not path.is_file():
+        return None
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = max(1, threads)
+    opts.inter_op_num_threads = 1
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    try:
+        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime raises its own exception types
+        raise CheckpointError(f"{path}: ONNX Runtime cannot load it: {e}") from e
+
+
+def onnx_mismatch(sess: Any, policy: torch.nn.Module, n: int = 64) -> float:
+    """Largest |action difference| between the ONNX graph and the torch weights on `n`
+    probe observations (inf when the graph's inputs/outputs are not obs (B, 160) -> action)."""
+    import torch
+
+    obs = np.random.default_rng(0).standard_normal((n, OBS_DIM)).astype(np.float32)
+    try:
+        got = np.stack([sess.run(["action"], {"obs": o[None]})[0][0] for o in obs])
+    except Exception:  # wrong names or shapes
+        return float("inf")
+    with torch.inference_mode():
+        want = policy(torch.from_numpy(obs)).numpy()
+    if got.shape != want.shape:
+        return float("inf")
+    return float(np.max(np.abs(got - want)))
+
+
 class ObsBuilder:
     """Builds the 160-dim student observation; keeps the last action and 2 steps of history."""
 
@@ -230,12 +281,16 @@ class RLBackend:
 
     name = "rl"
 
-    def __init__(self, checkpoint: str | os.PathLike[str], threads: int = 1) -> None:
-        """threads: torch's intra-op threads for this process (a 83k-parameter MLP at batch 1
-        is fastest on one: with torch's default, the core count, a call took ~1.1 ms at p50
-        on the busy 2-core dev machine against ~55 us on one thread, measured once)."""
+    def __init__(self, checkpoint: str | os.PathLike[str], threads: int = 1,
+                 runtime: str = "auto") -> None:  # fmt: skip
+        """threads: intra-op threads of torch (for this process) and of the ONNX session (a
+        83k-parameter MLP at batch 1 is fastest on one: with torch's default, the core
+        count, a call took ~1.1 ms at p50 on the busy 2-core dev machine against ~55 us on
+        one thread, measured once); runtime: see the module docstring."""
         import torch
 
+        if runtime not in RUNTIMES:
+            raise CheckpointError(f"runtime {runtime!r}; valid: {', '.join(RUNTIMES)}")
         if threads > 0:
             torch.set_num_threads(threads)
         self._torch = torch
@@ -243,17 +298,41 @@ class RLBackend:
         self.checkpoint = str(checkpoint)
         self.obs = ObsBuilder(self.spec.get("obs_scale"))
         self.default = np.array(robot.DEFAULT_POSE[robot.LOWER])
+        self._run = None
+        self.runtime = "torch"
+        if runtime != "torch":
+            self._use_onnx(runtime == "onnx", threads)
+
+    def _use_onnx(self, required: bool, threads: int) -> None:
+        sess, why = None, ""
+        try:
+            sess = onnx_session(self.checkpoint, threads)
+            if sess is None:
+                why = f"no {ONNX_FILE}"
+            elif (err := onnx_mismatch(sess, self.policy)) > ONNX_TOL:
+                sess, why = None, f"{ONNX_FILE} does not match {WEIGHTS_FILE} (max diff {err:.3g})"
+        except CheckpointError as e:
+            why = str(e)
+        if sess is None:
+            if required:
+                raise CheckpointError(f"{self.checkpoint}: runtime 'onnx': {why}")
+            log.warning("lbc rl: %s: %s; running the weights in torch", self.checkpoint, why)
+            return
+        self._run, self.runtime = sess.run, "onnx"
 
     def reset(self, p: Proprio) -> None:
         self.obs.reset(p)
 
     def act(self, cmd: Command, p: Proprio) -> np.ndarray:
         obs = self.obs.build(cmd, p)
-        with self._torch.inference_mode():
-            a = self.policy(self._torch.from_numpy(obs)[None])[0].numpy().astype(np.float64)
+        if self._run is not None:
+            a = self._run(["action"], {"obs": obs[None]})[0][0].astype(np.float64)
+        else:
+            with self._torch.inference_mode():
+                a = self.policy(self._torch.from_numpy(obs)[None])[0].numpy().astype(np.float64)
         a = np.where(np.isfinite(a), a, 0.0)
         self.obs.push(a)
         return self.default + ACTION_SCALE * a
 
     def detail(self) -> str:
-        return f"rl: {self.checkpoint}"
+        return f"rl ({self.runtime}): {self.checkpoint}"

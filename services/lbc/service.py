@@ -32,7 +32,9 @@ log = logging.getLogger("htd.lbc")
 
 @dataclass(frozen=True)
 class LBCConfig(ServiceConfig):
-    """backend: "model" (model-based WBC) or "rl" (student checkpoint directory).
+    """backend: "model" (model-based WBC) or "rl" (student checkpoint directory);
+    runtime: how "rl" runs the checkpoint, "auto" (ONNX Runtime when it has policy.onnx,
+    else torch), "onnx" or "torch" (services/lbc/rl.py).
 
     cmd_deadline_s / state_deadline_s: input ages [s] past which they count as stale.
     state_hz: rate the sim publishes state at (lockstep sync of the state inputs).
@@ -41,6 +43,7 @@ class LBCConfig(ServiceConfig):
     rate_hz: float = 50.0
     backend: Literal["model", "rl"] = "model"
     checkpoint: str = ""
+    runtime: Literal["auto", "onnx", "torch"] = "auto"
     cmd_deadline_s: float = 0.1
     state_deadline_s: float = 0.05
     state_hz: float = 50.0
@@ -49,6 +52,8 @@ class LBCConfig(ServiceConfig):
         super().__post_init__()
         if self.backend not in ("model", "rl"):
             raise ConfigError(f"backend: {self.backend!r}; valid: 'model', 'rl'")
+        if self.runtime not in ("auto", "onnx", "torch"):
+            raise ConfigError(f"runtime: {self.runtime!r}; valid: 'auto', 'onnx', 'torch'")
         if self.backend == "rl" and not self.checkpoint:
             raise ConfigError("checkpoint: required with backend = 'rl'")
         if self.cmd_deadline_s <= 0 or self.state_deadline_s <= 0:
@@ -63,7 +68,7 @@ def make_backend(cfg: LBCConfig) -> tuple[Backend, str]:
         try:
             from .rl import RLBackend
 
-            return RLBackend(cfg.checkpoint), ""
+            return RLBackend(cfg.checkpoint, runtime=cfg.runtime), ""
         except (ValueError, OSError, ImportError) as e:
             log.error("lbc: rl checkpoint refused, running the model backend: %s", e)
             return ModelBasedLBC(), str(e)

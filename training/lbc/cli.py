@@ -3,6 +3,9 @@
     python -m training.lbc.cli train --stage teacher --iterations 500 --envs 24 --out runs/t
     python -m training.lbc.cli train --stage teacher --iterations 500 --out runs/t --resume runs/t
     python -m training.lbc.cli train --stage student --teacher runs/t --iterations 50 --out runs/s
+    # at scale: all robots as MuJoCo Warp worlds on a GPU, PPO on the same GPU
+    python -m training.lbc.cli train --stage teacher --physics warp --device cuda:0 \
+        --envs 4096 --iterations 3000 --out runs/t_gpu
 
 `--set section.key=value` overrides any config field (sections: env, rewards,
 randomization, curriculum, arms, ppo, dagger; e.g. `--set rewards.sigma_h=0.05`,
@@ -53,7 +56,11 @@ def _override(obj: Any, key: str, value: Any, where: str) -> Any:
 def build_config(a: argparse.Namespace) -> RunConfig:
     from .ppo import PPOConfig
 
-    env = EnvConfig(num_envs=a.envs, seed=a.seed, hands=a.hands)
+    if a.physics == "mujoco" and a.device != "cpu" and a.stage == "student":
+        raise SystemExit(f"--device {a.device}: the student stage runs its networks on the CPU; "
+                         "a GPU is used there only with --physics warp")  # fmt: skip
+    env = EnvConfig(num_envs=a.envs, seed=a.seed, hands=a.hands, physics=a.physics,
+                    device=a.device if a.physics == "warp" else "cpu")  # fmt: skip
     ppo, dagger = PPOConfig(), DaggerConfig()
     for item in a.set or []:
         if "=" not in item or "." not in item.split("=", 1)[0]:
@@ -78,7 +85,8 @@ def build_config(a: argparse.Namespace) -> RunConfig:
     return RunConfig(out=a.out, iterations=a.iterations, resume=a.resume or "",
                      teacher=a.teacher or "", minutes=a.minutes, save_every=a.save_every,
                      threads=a.threads, env=env, ppo=ppo, dagger=dagger,
-                     restart_lr=a.restart_lr)  # fmt: skip
+                     restart_lr=a.restart_lr,
+                     device=a.device if a.stage == "teacher" else "cpu")  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -97,6 +105,12 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--hands", choices=("rigid", "sim"), default="rigid")
     t.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    t.add_argument("--physics", choices=("mujoco", "warp"), default="mujoco",
+                   help="mujoco: one MjData per robot on this CPU; warp: MuJoCo Warp worlds "
+                   "on --device (docs/lbc_training.md)")  # fmt: skip
+    t.add_argument("--device", default="cpu",
+                   help="cpu or cuda:N: the warp physics' device and the teacher's torch "
+                   "device")  # fmt: skip
     t.add_argument(
         "--restart-lr",
         type=float,

@@ -23,10 +23,10 @@ Episodes end on the fallen rule (DESIGN §4b: pelvis z < 0.18 m or gravity z > -
 unstable physics (terminated), or after `episode_s` (time-out). Ended robots are reset
 inside `step`; the returned observation is then the new episode's first.
 
-Scaling: the per-robot loop (`_physics`) is the only place that touches MuJoCo. Everything
-else is array code on (N, ...) batches, so on a GPU the loop is replaced by one batched call
-(MuJoCo Warp / mjlab: `mjwarp.step` on an (N,)-world `Data`, with the randomized fields as
-per-world model arrays) and the numpy arrays by torch tensors; docs/lbc_training.md.
+Physics (`EnvConfig.physics`, physics.py): "mujoco" steps one MjData per robot in a loop (this
+CPU); "warp" steps all robots as the worlds of one MuJoCo Warp `Data` on `EnvConfig.device`
+(a GPU at scale; Warp's "cpu" device in the tests). The engine is the only part that touches
+the physics state; everything here is array code on (N, ...) batches shared by both.
 """
 
 from __future__ import annotations
@@ -42,6 +42,7 @@ from common import robot
 from . import rewards, spatial
 from .arm_motion import ArmConfig, ArmMotion, load_arm_clips
 from .commands import CommandCurriculum, CurriculumConfig
+from .physics import PHYSICS, Layout, Physics, make_physics
 from .randomization import RandomizationConfig, Randomizer
 
 CONTROL_DT: Final = 0.02
@@ -52,8 +53,6 @@ PRIVILEGED_OBS: Final = 11
 STUDENT_OBS: Final = 160
 FEET: Final = ("left_ankle_roll_link", "right_ankle_roll_link")
 KNEES: Final = ("left_knee_link", "right_knee_link")
-_BAD = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
-        mujoco.mjtWarning.mjWARN_BADQVEL)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -66,7 +65,9 @@ class EnvConfig:
     joint's range inside which the joint-limit penalty is zero; init_noise_q: uniform noise on
     the initial joint angles [rad]; self_contacts_undesired: whether robot-robot contacts
     (e.g. an arm brushing the torso under the arm disturbance) count for the undesired-contact
-    penalty (False: only contacts of non-foot bodies with the environment count).
+    penalty (False: only contacts of non-foot bodies with the environment count);
+    physics: "mujoco" or "warp" (physics.py); device: where "warp" runs ("cuda:0", "cpu";
+    "mujoco" runs on "cpu" only).
     """
 
     num_envs: int = 16
@@ -80,6 +81,8 @@ class EnvConfig:
     init_noise_q: float = 0.05
     max_qvel: float = 200.0
     self_contacts_undesired: bool = False
+    physics: str = "mujoco"
+    device: str = "cpu"
     rewards: rewards.RewardConfig = field(default_factory=rewards.RewardConfig)
     randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
@@ -90,6 +93,11 @@ class EnvConfig:
             raise ValueError(f"EnvConfig.num_envs must be >= 1, got {self.num_envs}")
         if self.hands not in ("rigid", "sim"):
             raise ValueError(f"EnvConfig.hands {self.hands!r}; valid: 'rigid', 'sim'")
+        if self.physics not in PHYSICS:
+            raise ValueError(f"EnvConfig.physics {self.physics!r}; valid: {', '.join(PHYSICS)}")
+        if self.physics == "mujoco" and self.device != "cpu":
+            raise ValueError(f"EnvConfig.device {self.device!r}: physics 'mujoco' runs on "
+                             "'cpu' only (use physics 'warp' for a GPU)")  # fmt: skip
         if self.episode_s <= 0 or not 0 < self.resample_s[0] <= self.resample_s[1]:
             raise ValueError("EnvConfig: episode_s > 0 and 0 < resample_s[0] <= [1]")
 
@@ -113,8 +121,10 @@ class LBCEnv:
         self.n = n = cfg.num_envs
         self.rng = np.random.default_rng(cfg.seed)
         self.model = m = model if model is not None else build_training_model(cfg.hands)
-        self.datas = [mujoco.MjData(m) for _ in range(n)]
+        self._scratch = mujoco.MjData(m)  # initial poses (kinematics only)
         self._index(m)
+        self.physics: Physics = make_physics(cfg.physics, m, n, self.layout, cfg.max_qvel,
+                                             cfg.device)  # fmt: skip
         self.randomizer = Randomizer(cfg.randomization, m, n, self.lower_act,
                                      np.array([self.pelvis, self.torso]))  # fmt: skip
         clips = load_arm_clips(cfg.arms.mcap) if cfg.arms.mcap else []
@@ -131,24 +141,14 @@ class LBCEnv:
         ids = [m.joint(j).id for j in robot.BODY_JOINTS]
         self.body_qpos = m.jnt_qposadr[ids].copy()
         self.body_dof = m.jnt_dofadr[ids].copy()
-        act = np.array([m.actuator(j).id for j in robot.BODY_JOINTS])
-        self.lower_act, self.upper_act = act[robot.LOWER], act[robot.UPPER]
+        self.layout = lay = Layout(m, FEET, KNEES)
+        self.lower_act, self.upper_act = lay.lower_act, lay.upper_act
         self.finger_act = np.array([a for a in range(m.nu) if "_hand_" in m.actuator(a).name],
                                    np.int64)  # fmt: skip
         self.lower_qpos = self.body_qpos[robot.LOWER]
         self.lower_dof = self.body_dof[robot.LOWER]
-        self.pelvis, self.torso = m.body("pelvis").id, m.body("torso_link").id
-        self.feet = np.array([m.body(b).id for b in FEET])
-        self.knees = np.array([m.body(b).id for b in KNEES])
-        self.track = np.array([self.pelvis, self.torso, *self.feet, *self.knees])
-        robot_bodies = [
-            b for b in range(1, m.nbody) if m.body_rootid[b] == m.body_rootid[self.pelvis]
-        ]
-        self.nonfoot = np.array([b for b in robot_bodies if b not in set(self.feet.tolist())])
-        self.nonfoot_slot = np.full(m.nbody, -1)
-        self.nonfoot_slot[self.nonfoot] = np.arange(len(self.nonfoot))
-        self.is_robot = np.zeros(m.nbody, bool)
-        self.is_robot[robot_bodies] = True
+        self.pelvis, self.torso, self.feet, self.knees = lay.pelvis, lay.torso, lay.feet, lay.knees
+        self.nonfoot = lay.nonfoot
         sphere = mujoco.mjtGeom.mjGEOM_SPHERE
         self.foot_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in self.feet
                                     and m.geom_type[g] == sphere])  # fmt: skip
@@ -161,17 +161,7 @@ class LBCEnv:
         self.tau_nominal = np.abs(m.actuator_forcerange[self.lower_act, 1]).copy()
 
     def _alloc(self) -> None:
-        n, m = self.n, self.model
-        self.qpos = np.zeros((n, m.nq))
-        self.qvel = np.zeros((n, m.nv))
-        self.act_force = np.zeros((n, robot.N_LOWER))
-        self.xpos = np.zeros((n, len(self.track), 3))
-        self.xquat = np.zeros((n, 2, 4))
-        self.com = np.zeros((n, 3))
-        self.cfrc = np.zeros((n, m.nbody, 6))
-        self.env_contact = np.zeros((n, len(self.nonfoot)))
-        self._f6 = np.zeros(6)
-        self.healthy = np.ones(n, bool)
+        n = self.n
         self.cmd = np.zeros((n, 7))
         self.cmd_timer = np.zeros(n, np.int64)
         self.push_timer = np.zeros(n, np.int64)
@@ -198,27 +188,27 @@ class LBCEnv:
         return self._observe(self._state(ids=ids), fresh=ids)
 
     def _reset_ids(self, ids: np.ndarray) -> None:
-        m, rng = self.model, self.rng
+        m, rng, d = self.model, self.rng, self._scratch
         self.randomizer.draw(rng, ids)
+        self.physics.set_params(self.randomizer.world_fields())
         self.arms.reset(ids)
-        for i in ids:
-            d = self.datas[i]
+        qpos, ctrl = np.zeros((len(ids), m.nq)), np.zeros((len(ids), m.nu))
+        for k in range(len(ids)):
             mujoco.mj_resetData(m, d)
             q = self.default_body.copy()
             q[robot.LOWER] += rng.uniform(-1, 1, robot.N_LOWER) * self.cfg.init_noise_q
             d.qpos[self.body_qpos] = q
             yaw = rng.uniform(-np.pi, np.pi)
             d.qpos[3:7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
-            d.ctrl[self.lower_act] = q[robot.LOWER]
-            d.ctrl[self.upper_act] = q[robot.UPPER]
-            if len(self.finger_act):
-                d.ctrl[self.finger_act] = m.actuator_ctrlrange[self.finger_act, 0]
             mujoco.mj_kinematics(m, d)
             g = self.foot_geoms
             d.qpos[2] -= np.min(d.geom_xpos[g, 2] - m.geom_size[g, 0]) - 0.002
-            mujoco.mj_forward(m, d)
-            self._gather(i, d)
-        self.healthy[ids] = True
+            qpos[k] = d.qpos
+            ctrl[k, self.lower_act] = q[robot.LOWER]
+            ctrl[k, self.upper_act] = q[robot.UPPER]
+            if len(self.finger_act):
+                ctrl[k, self.finger_act] = m.actuator_ctrlrange[self.finger_act, 0]
+        self.physics.reset(ids, qpos, ctrl)
         self.cmd[ids] = self.curriculum.sample(rng, len(ids))
         self.cmd_timer[ids] = self._hold_steps(len(ids))
         self.push_timer[ids] = self.randomizer.push_steps(rng, len(ids), CONTROL_DT)
@@ -272,52 +262,22 @@ class LBCEnv:
         return obs, reward.astype(np.float32), done, info
 
     def _physics(self, target: np.ndarray, arms: np.ndarray, push: np.ndarray) -> None:
-        """The per-robot MuJoCo loop (the part a GPU backend replaces)."""
+        """One control step of the physics engine: targets, arms, pushes, DECIMATION steps."""
         m, cfg = self.model, self.cfg
         kick = self.rng.uniform(-1, 1, size=(self.n, 2)) * cfg.randomization.push_vel
         pushes = cfg.randomization.enabled and cfg.randomization.push_vel > 0
-        for i, d in enumerate(self.datas):
-            if not self.healthy[i]:
-                continue
-            self.randomizer.apply(i)
-            d.ctrl[self.lower_act] = target[i]
-            d.ctrl[self.upper_act] = arms[i]
-            if pushes and push[i]:
-                d.qvel[0:2] += kick[i]
-            for _ in range(DECIMATION):
-                mujoco.mj_step(m, d)
-            mujoco.mj_rnePostConstraint(m, d)
-            bad = any(d.warning[w].number for w in _BAD)
-            self.healthy[i] = bool(not bad and np.all(np.isfinite(d.qvel))
-                                   and np.max(np.abs(d.qvel)) < cfg.max_qvel)  # fmt: skip
-            if self.healthy[i]:
-                self._gather(i, d)
+        ctrl = np.zeros((self.n, m.nu))
+        ctrl[:, self.lower_act] = target
+        ctrl[:, self.upper_act] = arms
+        if len(self.finger_act):
+            ctrl[:, self.finger_act] = m.actuator_ctrlrange[self.finger_act, 0]
+        kicks = np.where(push[:, None], kick, 0.0) if pushes and push.any() else None
+        self.physics.step(ctrl, kicks, DECIMATION)
 
-    def _gather(self, i: int, d: mujoco.MjData) -> None:
-        self.qpos[i] = d.qpos
-        self.qvel[i] = d.qvel
-        self.act_force[i] = d.actuator_force[self.lower_act]
-        self.xpos[i] = d.xpos[self.track]
-        self.xquat[i, 0] = d.xquat[self.pelvis]
-        self.xquat[i, 1] = d.xquat[self.torso]
-        self.com[i] = d.subtree_com[self.pelvis]
-        self.cfrc[i] = d.cfrc_ext
-        self.env_contact[i] = self._env_contact_force(d)
-
-    def _env_contact_force(self, d: mujoco.MjData) -> np.ndarray:
-        """Per non-foot body, the largest contact force [N] against the environment."""
-        out = np.zeros(len(self.nonfoot))
-        if d.ncon == 0:
-            return out
-        m = self.model
-        b1, b2 = m.geom_bodyid[d.contact.geom1], m.geom_bodyid[d.contact.geom2]
-        r1, r2 = self.is_robot[b1], self.is_robot[b2]
-        for c in np.flatnonzero(r1 != r2):
-            slot = self.nonfoot_slot[b1[c] if r1[c] else b2[c]]
-            if slot >= 0:
-                mujoco.mj_contactForce(m, d, int(c), self._f6)
-                out[slot] = max(out[slot], float(np.linalg.norm(self._f6[:3])))
-        return out
+    # the engine's gathered arrays (physics.py)
+    qpos = property(lambda self: self.physics.qpos)
+    qvel = property(lambda self: self.physics.qvel)
+    healthy = property(lambda self: self.physics.healthy)
 
     def _commands(self) -> None:
         self.cmd_timer -= 1
@@ -331,10 +291,11 @@ class LBCEnv:
     def _state(self, target: np.ndarray | None = None,
                ids: np.ndarray | None = None) -> dict[str, np.ndarray]:  # fmt: skip
         """The reward state dict (rewards.py) from the gathered arrays."""
-        q = self.qpos[:, self.lower_qpos]
-        dq = self.qvel[:, self.lower_dof]
-        foot = self.xpos[:, 2:4]
-        f_foot = self.cfrc[:, self.feet, 3:6]
+        ph = self.physics
+        q = ph.qpos[:, self.lower_qpos]
+        dq = ph.qvel[:, self.lower_dof]
+        foot = ph.xpos[:, 2:4]
+        f_foot = ph.cfrc[:, self.feet, 3:6]
         contact = f_foot[:, :, 2] > self.cfg.contact_thr
         if ids is not None:  # robots just reset: no history of their own yet
             self.prev_dq[ids] = dq[ids]
@@ -349,17 +310,17 @@ class LBCEnv:
         r = self.randomizer
         s: dict[str, np.ndarray] = {
             "cmd": self.cmd.copy(),
-            "base_pos": self.qpos[:, 0:3],
-            "base_quat": self.qpos[:, 3:7],
-            "base_lin_vel_w": self.qvel[:, 0:3],
-            "base_ang_vel_b": self.qvel[:, 3:6],
-            "gravity_b": -spatial.quat_to_mat(self.qpos[:, 3:7])[:, 2, :],
-            "torso_quat": self.xquat[:, 1],
-            "torso_height": self.xpos[:, 1, 2],
+            "base_pos": ph.qpos[:, 0:3].copy(),
+            "base_quat": ph.qpos[:, 3:7].copy(),
+            "base_lin_vel_w": ph.qvel[:, 0:3].copy(),
+            "base_ang_vel_b": ph.qvel[:, 3:6].copy(),
+            "gravity_b": -spatial.quat_to_mat(ph.qpos[:, 3:7])[:, 2, :],
+            "torso_quat": ph.xquat[:, 1].copy(),
+            "torso_height": ph.xpos[:, 1, 2].copy(),
             "q": q,
             "dq": dq,
             "ddq": (dq - self.prev_dq) / CONTROL_DT,
-            "tau": self.act_force.copy(),
+            "tau": ph.act_force.copy(),
             "tau_comp": r.kp * (target - q) - r.kd * dq,
             "tau_max": np.broadcast_to(self.tau_nominal, q.shape),
             "action": self.action,
@@ -373,12 +334,12 @@ class LBCEnv:
             "t_contact": self.t_contact.copy(),
             "t_air": self.t_air.copy(),
             "foot_pos": foot.copy(),
-            "knee_pos": self.xpos[:, 4:6],
-            "com": self.com.copy(),
+            "knee_pos": ph.xpos[:, 4:6].copy(),
+            "com": ph.com.copy(),
             "nonfoot_force": (
-                np.linalg.norm(self.cfrc[:, self.nonfoot, 3:6], axis=2)
+                np.linalg.norm(ph.cfrc[:, self.nonfoot, 3:6], axis=2)
                 if self.cfg.self_contacts_undesired
-                else self.env_contact.copy()
+                else ph.env_contact.copy()
             ),
             "terminated": np.zeros(self.n, bool),
         }

@@ -99,7 +99,7 @@ class RslVecEnv(VecEnv):
         self.max_episode_length = env.max_episode_length
         self.device = device
         self.cfg: dict[str, Any] = {}
-        self.episode_length_buf = torch.zeros(env.n, dtype=torch.long)
+        self.episode_length_buf = torch.zeros(env.n, dtype=torch.long, device=device)
         self._obs = to_tensordict(env.reset(), device)
         self.last_terms: dict[str, np.ndarray] = {}
 
@@ -109,7 +109,7 @@ class RslVecEnv(VecEnv):
     def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
         obs, reward, done, info = self.env.step(actions.detach().cpu().numpy())
         self._obs = to_tensordict(obs, self.device)
-        self.episode_length_buf = torch.from_numpy(self.env.ep_len.copy())
+        self.episode_length_buf = torch.from_numpy(self.env.ep_len.copy()).to(self.device)
         self.last_terms = info["terms"]
         extras = {"time_outs": torch.from_numpy(info["time_outs"]).to(self.device)}
         return (self._obs, torch.from_numpy(reward).to(self.device),

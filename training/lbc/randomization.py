@@ -1,7 +1,8 @@
 """Domain randomization (paper appendix, Table "Domain randomizations") and observation noise.
 
-Per robot, drawn at each reset and written into the shared MjModel right before that robot's
-physics steps (`Randomizer.apply`), so N robots share one compiled model:
+Per robot, drawn at each reset; `Randomizer.world_fields` gives every robot's model fields,
+which the physics engine applies (physics.py: the MuJoCo loop writes a robot's row into the
+shared MjModel right before that robot steps, MuJoCo Warp holds per-world model arrays):
 
 | paper | here |
 |---|---|
@@ -52,7 +53,7 @@ class RandomizationConfig:
 
 
 class Randomizer:
-    """Per-robot physics parameters over one shared model; `apply(i)` before robot i steps."""
+    """Per-robot physics parameters over one shared model (see `world_fields`)."""
 
     def __init__(self, cfg: RandomizationConfig, model: mujoco.MjModel, n: int,
                  lower_act: np.ndarray, bodies: np.ndarray) -> None:  # fmt: skip
@@ -89,18 +90,24 @@ class Randomizer:
         self.kp[ids] = self.nominal["kp"] * rng.uniform(*c.kp_scale, size=(m, k)) * s
         self.kd[ids] = self.nominal["kd"] * rng.uniform(*c.kd_scale, size=(m, k)) * s
 
-    def apply(self, i: int) -> None:
-        """Write robot i's parameters into the shared model."""
+    def world_fields(self) -> dict[str, np.ndarray]:
+        """Every robot's randomized model fields, whole: {field name: (N, *field shape)}, for
+        the physics engines (the MuJoCo loop writes row i into the shared model before robot
+        i steps; MuJoCo Warp keeps them as per-world model arrays). {} when disabled."""
         if not self.cfg.enabled:
-            return
-        m, a = self.model, self.act
-        m.geom_friction[:, 0] = self.friction[i]
-        m.body_mass[self.bodies[0]] = self.nominal["mass"] + self.mass_delta[i]
-        m.body_ipos[self.bodies] = self.nominal["ipos"] + self.com[i]
-        m.actuator_gainprm[a, 0] = self.kp[i]
-        m.actuator_biasprm[a, 1] = -self.kp[i]
-        m.actuator_biasprm[a, 2] = -self.kd[i]
-        m.actuator_forcerange[a] = self.nominal["force"] * self.strength[i][:, None]
+            return {}
+        m, a, n, b = self.model, self.act, self.n, self.bodies
+        out = {name: np.repeat(getattr(m, name)[None].copy(), n, axis=0) for name in (
+            "geom_friction", "body_mass", "body_ipos", "actuator_gainprm", "actuator_biasprm",
+            "actuator_forcerange")}  # fmt: skip
+        out["geom_friction"][:, :, 0] = self.friction[:, None]
+        out["body_mass"][:, b[0]] = self.nominal["mass"] + self.mass_delta
+        out["body_ipos"][:, b] = self.nominal["ipos"] + self.com
+        out["actuator_gainprm"][:, a, 0] = self.kp
+        out["actuator_biasprm"][:, a, 1] = -self.kp
+        out["actuator_biasprm"][:, a, 2] = -self.kd
+        out["actuator_forcerange"][:, a] = self.nominal["force"] * self.strength[:, :, None]
+        return out
 
     def effort_limit(self) -> np.ndarray:
         """(N, k) effort limit of each robot's lower joints [N m]."""

@@ -40,7 +40,10 @@ TEACHER_FORMAT = "htd-lbc-teacher/1"
 @dataclass(frozen=True)
 class RunConfig:
     """One training run. resume: a run folder of the same stage to continue from; teacher:
-    the teacher run folder the student distils; minutes: wall-clock cap (0 = none)."""
+    the teacher run folder the student distils; minutes: wall-clock cap (0 = none); device:
+    where the teacher's networks and PPO updates run (torch: "cpu", "cuda:0"; the student's
+    small MLPs stay on the CPU). The physics engine and its device are `env.physics` and
+    `env.device`."""
 
     out: str
     iterations: int = 100
@@ -53,6 +56,7 @@ class RunConfig:
     ppo: Any = None  # PPOConfig (imported lazily with rsl-rl)
     dagger: DaggerConfig = field(default_factory=DaggerConfig)
     restart_lr: float = 0.0  # teacher resume: restart the adaptive learning rate here (0: keep)
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         if self.iterations < 0 or self.save_every < 1 or self.threads < 1:
@@ -164,12 +168,13 @@ def train_teacher(cfg: RunConfig) -> dict[str, Any]:
         prior = load_teacher_meta(cfg.resume)
         ppo_cfg = ppo_config_of(prior)
     env = LBCEnv(replace(cfg.env, seed=cfg.env.seed + int(prior["iteration"])))
-    venv = RslVecEnv(env)
-    alg = make_ppo(venv, ppo_cfg)
+    venv = RslVecEnv(env, cfg.device)
+    alg = make_ppo(venv, ppo_cfg, cfg.device)
     if cfg.resume:
         alg.actor.load_state_dict(_teacher_weights(cfg.resume, "actor"))
         alg.critic.load_state_dict(_teacher_weights(cfg.resume, "critic"))
-        opt = torch.load(Path(cfg.resume) / "optimizer.pt", weights_only=True)
+        opt = torch.load(Path(cfg.resume) / "optimizer.pt", weights_only=True,
+                         map_location=cfg.device)  # fmt: skip
         alg.optimizer.load_state_dict(opt)
         alg.learning_rate = cfg.restart_lr or float(prior["learning_rate"])
         for g in alg.optimizer.param_groups:
