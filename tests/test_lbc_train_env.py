@@ -184,3 +184,27 @@ def test_undesired_contacts_count_the_floor_not_self_contacts(model) -> None:  #
     standing = LBCEnv(EnvConfig(num_envs=1, randomization=NO_RAND), model)
     _, _, _, info = standing.step(np.zeros((1, 15)))
     assert info["terms"]["undesired_contacts"][0] == 0.0
+
+
+def test_randomized_base_mass_moves_the_com_it_reports(model) -> None:  # type: ignore[no-untyped-def]
+    env = LBCEnv(EnvConfig(num_envs=3, randomization=RandomizationConfig(noise=False)), model)
+    env.step(np.zeros((3, 15)))
+    fields = env.randomizer.world_fields()
+    for i, d in enumerate(env.physics.datas):
+        mass = fields["body_mass"][i]
+        root = model.body_rootid == model.body_rootid[env.pelvis]
+        true = (mass[root, None] * d.xipos[root]).sum(axis=0) / mass[root].sum()
+        np.testing.assert_allclose(env.physics.com[i], true, atol=1e-9)  # with its own mass
+
+
+def test_world_fields_rebuild_only_the_robots_drawn(model) -> None:  # type: ignore[no-untyped-def]
+    env = LBCEnv(EnvConfig(num_envs=3), model)
+    r = env.randomizer
+    before = {k: v.copy() for k, v in r.world_fields().items()}
+    r.draw(np.random.default_rng(5), np.array([1]))
+    after = r.world_fields()
+    for k in before:
+        np.testing.assert_array_equal(after[k][[0, 2]], before[k][[0, 2]])
+    np.testing.assert_allclose(after["actuator_gainprm"][1, env.lower_act, 0], r.kp[1])
+    assert after["body_mass"][1, env.pelvis] == pytest.approx(r.nominal["mass"] + r.mass_delta[1])
+    assert not np.array_equal(after["actuator_gainprm"][1], before["actuator_gainprm"][1])

@@ -54,24 +54,41 @@ def test_warp_steps_the_same_randomized_robots_as_the_mujoco_loop(pair) -> None:
         np.testing.assert_allclose(warp.qpos, cpu.qpos, atol=1e-3, err_msg=f"step {k}")
         np.testing.assert_allclose(o_w["critic"], o_c["critic"], atol=0.05, err_msg=f"step {k}")
         np.testing.assert_allclose(rew_w, rew_c, rtol=0.01, atol=1e-3, err_msg=f"step {k}")
+        np.testing.assert_allclose(warp.physics.com, cpu.physics.com, atol=1e-3)  # own masses
     f_w = warp.physics.cfrc[:, warp.feet, 5]
     np.testing.assert_allclose(f_w, cpu.physics.cfrc[:, cpu.feet, 5], rtol=0.05, atol=5.0)
     assert np.all(f_w.sum(axis=1) > 200.0)  # the feet carry the robot (~35 kg)
 
 
-def test_warp_fallen_robot_terminates_and_counts_floor_contacts(pair) -> None:  # type: ignore[no-untyped-def]
-    _, warp = pair
-    d = warp.physics.d
+def _lay_down(env: LBCEnv, z: float) -> None:
+    d = env.physics.d  # type: ignore[attr-defined]
     q = d.qpos.numpy()
     q[0, 3:7] = [np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0]  # robot 0 on its side
-    q[0, 2] = 0.15
+    q[0, 2] = z
+    q[0, env.body_qpos] = env.default_body  # in the default pose
     d.qpos.assign(q)
+
+
+def test_warp_fallen_robot_terminates_and_counts_floor_contacts(pair) -> None:  # type: ignore[no-untyped-def]
+    _, warp = pair
+    _lay_down(warp, 0.25)
     _, _, done, info = warp.step(np.zeros((N, 15)))
     assert done.tolist() == [True, False, False] and info["fallen"][0]
     assert info["terms"]["undesired_contacts"][0] < 0  # torso/arm on the floor
     assert np.all(info["terms"]["undesired_contacts"][1:] == 0.0)
     assert warp.qpos[0, 2] > 0.6  # robot 0 reset upright, in its own world only
     assert warp.physics.healthy.all()
+
+
+def test_warp_world_out_of_constraint_rows_is_ended_not_stepped_on(pair) -> None:  # type: ignore[no-untyped-def]
+    _, warp = pair
+    before = warp.physics.overflow_worlds
+    _lay_down(warp, 0.15)  # sunk into the floor: ~800 constraint rows, 512 allocated
+    _, _, done, info = warp.step(np.zeros((N, 15)))
+    assert warp.physics.overflow_worlds == before + 1
+    assert done.tolist() == [True, False, False]  # terminated (unhealthy), then reset
+    assert info["terms"]["termination"][0] < 0 and warp.physics.healthy.all()
+    assert warp.qpos[0, 2] > 0.6
 
 
 def test_ppo_iterations_on_warp_physics(tmp_path: Path) -> None:

@@ -206,7 +206,10 @@ def onnx_session(directory: str | os.PathLike[str], threads: int = 1) -> Any | N
     path = Path(directory) / ONNX_FILE
     if not path.is_file():
         return None
-    import onnxruntime as ort
+    try:
+        import onnxruntime as ort
+    except (ImportError, OSError) as e:
+        raise CheckpointError(f"onnxruntime cannot be imported: {e}") from e
 
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = max(1, threads)

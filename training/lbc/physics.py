@@ -181,28 +181,25 @@ class MujocoPhysics(_Arrays):
                                                     geom, force, 1)[0]  # fmt: skip
 
 
-#: Model fields the randomizer writes, with their Warp element types (see `WarpPhysics`).
-_WARP_FIELDS: Final = {
-    "geom_friction": "vec3",
-    "body_mass": "float",
-    "body_ipos": "vec3",
-    "actuator_gainprm": "vec10",
-    "actuator_biasprm": "vec10",
-    "actuator_forcerange": "vec2",
-}
+#: Model fields the randomizer writes (all per-world "*" fields in MuJoCo Warp).
+WORLD_FIELDS: Final = ("geom_friction", "body_mass", "body_subtreemass", "body_ipos",
+                       "actuator_gainprm", "actuator_biasprm", "actuator_forcerange")  # fmt: skip
 
 
 class WarpPhysics(_Arrays):
     """All robots as the worlds of one MuJoCo Warp `Data` (see the module docstring).
 
     device: a Warp device ("cuda:0", "cpu"); nconmax / njmax: contacts and constraint rows
-    allocated per world (an overflow is an error, never a silent drop).
+    allocated per world. MuJoCo Warp drops what does not fit and flags it in `Data.overflow`:
+    a world that ran out of constraint rows is marked unhealthy (so it terminates and is
+    reset, like a robot whose physics went bad in the MuJoCo loop), and an overflow of the
+    shared contact pools is an error naming the setting to raise.
     """
 
     name = "warp"
 
     def __init__(self, m: mujoco.MjModel, n: int, layout: Layout, max_qvel: float,
-                 device: str = "cuda:0", nconmax: int = 64, njmax: int = 256) -> None:  # fmt: skip
+                 device: str = "cuda:0", nconmax: int = 96, njmax: int = 512) -> None:  # fmt: skip
         try:
             import mujoco_warp as mjw
             import warp as wp
@@ -222,23 +219,27 @@ class WarpPhysics(_Arrays):
         mujoco.mj_forward(m, d0)
         with wp.ScopedDevice(self.device):
             self.m: Any = mjw.put_model(m)
+            self.m.opt.warn_overflow = 0  # checked here per control step, no device printf
             self.d: Any = mjw.put_data(m, d0, nworld=n, nconmax=nconmax, njmax=njmax)
             self._force: Any = wp.zeros(self.d.naconmax, dtype=wp.spatial_vector)
             self._ids: Any = wp.array(np.arange(self.d.naconmax, dtype=np.int32), dtype=int)
-        self._types = {"float": float, "vec2": wp.vec2, "vec3": wp.vec3,
-                       "vec10": mjw._src.types.vec10}  # fmt: skip
+            self._mask: Any = wp.zeros(n, dtype=bool)
+        ot = mjw._src.types.OverflowType
+        self._per_world = int(ot.NEFC | ot.NJMAX_NNZ)
+        self._shared = int(ot.BROADPHASE | ot.NARROWPHASE | ot.CCD)
+        self.overflow_worlds = 0  # worlds marked unhealthy for lack of constraint rows
         self._fields: dict[str, Any] = {}
 
     def set_params(self, params: dict[str, np.ndarray]) -> None:
         wp = self.wp
         with wp.ScopedDevice(self.device):
             for name, value in params.items():
-                if name not in _WARP_FIELDS:
-                    raise KeyError(f"per-world field {name!r}; valid: {', '.join(_WARP_FIELDS)}")
+                if name not in WORLD_FIELDS:
+                    raise KeyError(f"per-world field {name!r}; valid: {', '.join(WORLD_FIELDS)}")
                 arr = self._fields.get(name)
                 data = np.ascontiguousarray(value, np.float32)
-                if arr is None or arr.shape[0] != data.shape[0]:
-                    arr = wp.array(data, dtype=self._types[_WARP_FIELDS[name]])
+                if arr is None:
+                    arr = wp.array(data, dtype=getattr(self.m, name).dtype)
                     self._fields[name] = arr
                     setattr(self.m, name, arr)
                 else:
@@ -249,7 +250,8 @@ class WarpPhysics(_Arrays):
         mask = np.zeros(self.n, bool)
         mask[ids] = True
         with wp.ScopedDevice(self.device):
-            mjw.reset_data(self.m, d, reset=wp.array(mask, dtype=bool))
+            self._mask.assign(mask)
+            mjw.reset_data(self.m, d, reset=self._mask)
             q, u = d.qpos.numpy(), d.ctrl.numpy()
             q[ids], u[ids] = qpos, ctrl
             d.qpos.assign(q)
@@ -270,9 +272,15 @@ class WarpPhysics(_Arrays):
             for _ in range(substeps):
                 mjw.step(self.m, d)
             mjw.rne_postconstraint(self.m, d)
-        if int(d.nacon.numpy()[0]) > d.naconmax:
-            raise RuntimeError(f"mujoco_warp contact overflow: {int(d.nacon.numpy()[0])} > "
-                               f"{d.naconmax}; raise WarpPhysics nconmax")  # fmt: skip
+        flags = d.overflow.numpy()  # sticky per world until its reset
+        if np.any(flags & self._shared):
+            bits = int(np.bitwise_or.reduce(flags & self._shared))
+            raise RuntimeError(f"mujoco_warp contact pool overflow (flags {bits}, "
+                               f"{d.naconmax} contacts for {self.n} worlds); raise "
+                               "WarpPhysics nconmax")  # fmt: skip
+        short = (flags & self._per_world) != 0
+        self.overflow_worlds += int(np.sum(short & self.healthy))
+        self.healthy &= ~short
         qvel = d.qvel.numpy()
         self.healthy &= (
             np.all(np.isfinite(qvel), axis=1)
@@ -295,12 +303,12 @@ class WarpPhysics(_Arrays):
         self.cfrc[ids] = d.cfrc_ext.numpy()[ids]
         nc = min(int(d.nacon.numpy()[0]), d.naconmax)
         self.env_contact[ids] = 0.0
-        if nc:
+        if nc:  # copy only the nc live contacts to the host
             with wp.ScopedDevice(self.device):
-                mjw.contact_force(self.m, d, self._ids, False, self._force)
-            world = d.contact.worldid.numpy()[:nc]
-            geom = d.contact.geom.numpy()[:nc]
-            f = np.linalg.norm(self._force.numpy()[:nc, 0:3], axis=1)  # force:torque
+                mjw.contact_force(self.m, d, self._ids[:nc], False, self._force[:nc])
+            world = d.contact.worldid[:nc].numpy()
+            geom = d.contact.geom[:nc].numpy()
+            f = np.linalg.norm(self._force[:nc].numpy()[:, 0:3], axis=1)  # force:torque
             got = env_contact_force(lay, self.model, world, geom, f, self.n)
             self.env_contact[ids] = got[ids]
 

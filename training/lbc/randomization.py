@@ -26,6 +26,10 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+#: The model fields `Randomizer.world_fields` returns (physics.WORLD_FIELDS).
+_FIELDS = ("geom_friction", "body_mass", "body_subtreemass", "body_ipos", "actuator_gainprm",
+           "actuator_biasprm", "actuator_forcerange")  # fmt: skip
+
 
 @dataclass(frozen=True)
 class RandomizationConfig:
@@ -68,6 +72,16 @@ class Randomizer:
             "kd": -model.actuator_biasprm[lower_act, 2].copy(),
             "force": model.actuator_forcerange[lower_act].copy(),
         }
+        chain, body = [], int(bodies[0])
+        while True:  # the mass body, its parent, ... up to the world body
+            chain.append(body)
+            if body == 0:
+                break
+            body = int(model.body_parentid[body])
+        self._mass_chain = np.array(chain)
+        self._base = {name: getattr(model, name).copy() for name in _FIELDS}  # nominal, whole
+        self._fields: dict[str, np.ndarray] | None = None
+        self._dirty = np.ones(n, bool)
         k = len(lower_act)
         self.friction = np.full(n, float(np.median(self.nominal["friction"])))
         self.mass_delta = np.zeros(n)
@@ -85,6 +99,7 @@ class Randomizer:
         self.friction[ids] = rng.uniform(*c.friction, size=m)
         self.mass_delta[ids] = rng.uniform(*c.base_mass, size=m)
         self.com[ids] = rng.uniform(-c.com_offset, c.com_offset, size=(m, len(self.bodies), 3))
+        self._dirty[ids] = True
         self.strength[ids] = rng.uniform(*c.motor_strength, size=(m, k))
         s = self.strength[ids]
         self.kp[ids] = self.nominal["kp"] * rng.uniform(*c.kp_scale, size=(m, k)) * s
@@ -93,21 +108,36 @@ class Randomizer:
     def world_fields(self) -> dict[str, np.ndarray]:
         """Every robot's randomized model fields, whole: {field name: (N, *field shape)}, for
         the physics engines (the MuJoCo loop writes row i into the shared model before robot
-        i steps; MuJoCo Warp keeps them as per-world model arrays). {} when disabled."""
+        i steps; MuJoCo Warp keeps them as per-world model arrays). {} when disabled. The
+        arrays are kept and only the rows of robots drawn since the last call are rebuilt."""
         if not self.cfg.enabled:
             return {}
-        m, a, n, b = self.model, self.act, self.n, self.bodies
-        out = {name: np.repeat(getattr(m, name)[None].copy(), n, axis=0) for name in (
-            "geom_friction", "body_mass", "body_ipos", "actuator_gainprm", "actuator_biasprm",
-            "actuator_forcerange")}  # fmt: skip
-        out["geom_friction"][:, :, 0] = self.friction[:, None]
-        out["body_mass"][:, b[0]] = self.nominal["mass"] + self.mass_delta
-        out["body_ipos"][:, b] = self.nominal["ipos"] + self.com
-        out["actuator_gainprm"][:, a, 0] = self.kp
-        out["actuator_biasprm"][:, a, 1] = -self.kp
-        out["actuator_biasprm"][:, a, 2] = -self.kd
-        out["actuator_forcerange"][:, a] = self.nominal["force"] * self.strength[:, :, None]
-        return out
+        n = self.n
+        if self._fields is None:
+            self._fields = {name: np.repeat(self._base[name][None], n, axis=0)
+                            for name in _FIELDS}  # fmt: skip
+            self._dirty[:] = True
+        ids = np.flatnonzero(self._dirty)
+        if len(ids):
+            self._write_rows(self._fields, ids)
+            self._dirty[:] = False
+        return self._fields
+
+    def _write_rows(self, out: dict[str, np.ndarray], ids: np.ndarray) -> None:
+        a, b, nom = self.act, self.bodies, self.nominal
+        for name in _FIELDS:
+            out[name][ids] = self._base[name]
+        out["geom_friction"][ids, :, 0] = self.friction[ids, None]
+        out["body_mass"][ids, b[0]] = nom["mass"] + self.mass_delta[ids]
+        # the COM divides by the subtree masses: the mass body and each of its ancestors
+        out["body_subtreemass"][np.ix_(ids, self._mass_chain)] += self.mass_delta[ids, None]
+        out["body_ipos"][ids[:, None], b[None, :]] = nom["ipos"] + self.com[ids]
+        out["actuator_gainprm"][ids[:, None], a[None, :], 0] = self.kp[ids]
+        out["actuator_biasprm"][ids[:, None], a[None, :], 1] = -self.kp[ids]
+        out["actuator_biasprm"][ids[:, None], a[None, :], 2] = -self.kd[ids]
+        out["actuator_forcerange"][ids[:, None], a[None, :]] = (
+            nom["force"] * self.strength[ids][:, :, None]
+        )
 
     def effort_limit(self) -> np.ndarray:
         """(N, k) effort limit of each robot's lower joints [N m]."""

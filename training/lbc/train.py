@@ -173,8 +173,10 @@ def train_teacher(cfg: RunConfig) -> dict[str, Any]:
     if cfg.resume:
         alg.actor.load_state_dict(_teacher_weights(cfg.resume, "actor"))
         alg.critic.load_state_dict(_teacher_weights(cfg.resume, "critic"))
+        # on the CPU: load_state_dict moves the moments to the parameters' device and keeps
+        # Adam's step counters on the host (no device sync per parameter and update)
         opt = torch.load(Path(cfg.resume) / "optimizer.pt", weights_only=True,
-                         map_location=cfg.device)  # fmt: skip
+                         map_location="cpu")  # fmt: skip
         alg.optimizer.load_state_dict(opt)
         alg.learning_rate = cfg.restart_lr or float(prior["learning_rate"])
         for g in alg.optimizer.param_groups:
