@@ -112,3 +112,28 @@ def test_reset_restarts_from_the_measured_state(sim: Physics, lm: LBCModel) -> N
     q = lbc.act(NEUTRAL, p)
     # one tick from the default pose: a small, bounded step (velocity limits + feed-forward)
     assert np.max(np.abs(q - np.array(robot.DEFAULT_POSE[robot.LOWER]))) < 0.5
+
+
+def test_command_filter_limits_speed_and_acceleration_and_lands_on_the_target() -> None:
+    from services.lbc.model_based import filter_command
+
+    dt, v_max, a_max = 0.02, np.array([0.4, 3.0]), np.array([0.0, 15.0])
+    x, v, target = np.array([0.7, -1.5]), np.zeros(2), np.array([0.4, 1.4])
+    xs, vs = [x], [v]
+    for _ in range(200):
+        x, v = filter_command(x, v, target, v_max, a_max, dt)
+        xs.append(x)
+        vs.append(v)
+    X, V = np.array(xs), np.array(vs)
+    np.testing.assert_array_equal(X[-1], target)  # exactly there, and at rest
+    assert np.all(V[-1] == 0.0)
+    speed = np.abs(np.diff(X, axis=0)) / dt
+    assert np.all(speed <= v_max + 1e-9)
+    dv = np.abs(np.diff(V[:, 1]))  # yaw: bounded acceleration; the stop on the target within 2x
+    land = int(np.argmax(X[:, 1] == target[1])) - 1
+    assert np.all(np.delete(dv, land) <= a_max[1] * dt + 1e-9) and dv[land] <= 2 * a_max[1] * dt
+    assert np.all(np.diff(X[:, 1]) >= 0) and np.all(np.diff(X[:, 0]) <= 0)  # no overshoot
+    t_h = np.argmax(X[:, 0] == target[0]) * dt  # height: constant speed, 0.3 m / 0.4 m/s
+    assert t_h == pytest.approx(0.76, abs=0.021)
+    t_y = np.argmax(X[:, 1] == target[1]) * dt  # yaw: 2.9 rad, trapezoid 0.2 s ramps at 3 rad/s
+    assert 1.1 <= t_y <= 1.25

@@ -169,3 +169,15 @@ def test_onnx_that_disagrees_with_the_weights_is_refused_or_skipped(tmp_path: Pa
 def test_the_shipped_student_runs_on_onnx_runtime_by_default() -> None:
     be = RLBackend("training/lbc/checkpoints/student")
     assert be.runtime == "onnx"
+
+
+def test_auto_runtime_falls_back_to_torch_without_onnxruntime(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import sys
+
+    d, _ = _with_onnx(tmp_path)
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # import raises ImportError
+    assert RLBackend(d).runtime == "torch"
+    with pytest.raises(CheckpointError, match="onnxruntime cannot be imported"):
+        RLBackend(d, runtime="onnx")

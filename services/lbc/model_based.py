@@ -17,6 +17,9 @@ Each 50 Hz tick:
 4. A slow integrator on the measured torso roll/pitch/yaw and height removes the remaining
    steady-state error (PD sag the model does not predict).
 
+The torso command is tracked in the pelvis heading frame (the metric's frame, metrics.py),
+after a command filter: rate limits, and for yaw also an acceleration limit.
+
 Velocity commands are ignored and counted (`velocity_ignored`): this backend does not walk
 (docs/lbc.md says what was tried).
 """
@@ -56,7 +59,14 @@ class ModelBackendConfig:
     waist_posture_cost: float = 0.02
     max_joint_vel: float = 3.0  # IK joint speed limit [rad/s]
     height_rate: float = 0.4  # command rate limits [m/s], [rad/s]
-    angle_rate: float = 1.5
+    angle_rate: float = 1.5  # roll, pitch
+    yaw_rate: float = 3.0
+    # acceleration limits of the command filter [m/s^2], [rad/s^2]; 0: rate limit only
+    # (a fast waist-yaw swing is harmless once its start and stop are smoothed; faster roll
+    # or pitch tips the robot over: docs/lbc.md)
+    height_acc: float = 0.0
+    angle_acc: float = 0.0
+    yaw_acc: float = 15.0
     dcm_gain: float = 1.5  # k in p = c_ref + (1 + k)(xi - c_ref)
     cop_margin: float = 0.015  # support polygon shrink [m]
     com_offset_x: float = 0.0  # COM target ahead of the sole midpoint [m]
@@ -65,6 +75,7 @@ class ModelBackendConfig:
     i_angle_max: float = 0.15  # [rad]
     i_height_max: float = 0.05  # [m]
     feedforward: bool = True
+    pelvis_frame: bool = True  # torso command relative to the pelvis heading (else the feet's)
     # command governor: between heights govern_h [m], |roll| <= govern_roll and
     # pitch >= govern_pitch [rad] grow linearly from the first value to the second
     govern_h: tuple[float, float] = (0.35, 0.6)
@@ -74,6 +85,26 @@ class ModelBackendConfig:
     def __post_init__(self) -> None:
         if self.dt <= 0 or self.max_joint_vel <= 0:
             raise ValueError("ModelBackendConfig: dt and max_joint_vel must be > 0")
+
+
+def filter_command(x: np.ndarray, v: np.ndarray, target: np.ndarray, v_max: np.ndarray,
+                   a_max: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """One step of the command filter, per component: towards `target` at most `v_max` fast;
+    where `a_max` > 0 also with at most `a_max` acceleration, braking in time to stop on
+    the target (a trapezoidal velocity profile), else at constant speed. Returns (x, v)."""
+    err = target - x
+    limited = a_max > 0
+    a = np.where(limited, a_max, 0.0)
+    # the most speed that still stops on the target, braking by a * dt per step (discrete
+    # form of sqrt(2 a |err|): distance v^2 / 2a + v dt / 2)
+    v_stop = np.sqrt((a * dt / 2) ** 2 + 2 * a * np.abs(err)) - a * dt / 2
+    v_want = np.where(limited, np.sign(err) * np.minimum(v_max, v_stop),
+                      np.clip(err / dt, -v_max, v_max))  # fmt: skip
+    dv = np.where(limited, a_max * dt, np.inf)
+    v = v + np.clip(v_want - v, -dv, dv)
+    step = v * dt
+    done = np.abs(err) <= np.maximum(np.abs(step), 1e-9)  # land on the target exactly
+    return np.where(done, target, x + step), np.where(done, 0.0, v)
 
 
 class _HeightTask(mink.Task):
@@ -187,6 +218,7 @@ class ModelBasedLBC:
         self.yaw0 = float(np.arctan2(*(self._heading_vec()[::-1])))
         rpy = torso_rpy(p.base_quat, p.torso_quat)
         self.cmd_f = np.array([self.dm.xpos[lm.torso, 2], *rpy])  # height, roll, pitch, yaw
+        self.cmd_v = np.zeros(4)
         self.i_h = 0.0
         self.i_rot = np.zeros(3)
         self.last = np.array(self.q_ref[lm.body_qpos[robot.LOWER]])
@@ -231,19 +263,20 @@ class ModelBasedLBC:
         return r[:2, 0]
 
     def _track_command(self, cmd: Command, p: Proprio) -> None:
-        """Rate-limit the command; integrate the measured torso height and orientation error
-        (the orientation error as a rotation vector in the world frame, which stays
+        """Filter the command (`filter_command`); integrate the measured torso height and
+        orientation error (the latter as a rotation vector in the world frame, which stays
         well-defined near pitch = pi/2 where the Euler angles do not)."""
         c = self.cfg
         want = self._govern(np.array([cmd.height, cmd.roll, cmd.pitch, cmd.yaw]))
-        rate = np.array([c.height_rate, c.angle_rate, c.angle_rate, c.angle_rate]) * c.dt
-        self.cmd_f += np.clip(want - self.cmd_f, -rate, rate)
+        v_max = np.array([c.height_rate, c.angle_rate, c.angle_rate, c.yaw_rate])
+        acc = np.array([c.height_acc, c.angle_acc, c.angle_acc, c.yaw_acc])
+        self.cmd_f, self.cmd_v = filter_command(self.cmd_f, self.cmd_v, want, v_max, acc, c.dt)
         if np.any(np.abs(want - self.cmd_f) > 1e-6):
             return  # integrate only once the command has settled
         h_meas = self.dm.xpos[self.lm.torso, 2]
         self.i_h = float(np.clip(self.i_h + c.ki_height * c.dt * (self.cmd_f[0] - h_meas),
                                  -c.i_height_max, c.i_height_max))  # fmt: skip
-        r_t = self._torso_target(np.zeros(3))
+        r_t = self._torso_target(np.zeros(3), self._frame_yaw(self.dm))
         r_m = quat_to_mat(p.torso_quat)
         err = mink.SO3.from_matrix(r_t @ r_m.T).log()
         i_rot = self.i_rot + c.ki_angle * c.dt * err
@@ -265,11 +298,18 @@ class ModelBasedLBC:
             self.governed += 1
         return out
 
-    def _torso_target(self, correction: np.ndarray) -> np.ndarray:
-        """World rotation of the torso target: the command in the feet heading frame,
+    def _frame_yaw(self, d: mujoco.MjData) -> float:
+        """Yaw of the frame the torso command is given in: the pelvis heading of `d` (the
+        metric's frame, metrics.torso_rpy) when `pelvis_frame`, else the feet heading."""
+        if not self.cfg.pelvis_frame:
+            return float(self.yaw0)
+        return heading(d.xmat[self.lm.pelvis].reshape(3, 3))
+
+    def _torso_target(self, correction: np.ndarray, frame_yaw: float) -> np.ndarray:
+        """World rotation of the torso target: the command in the heading frame `frame_yaw`,
         pre-rotated by the integrator's world-frame `correction` (rotation vector)."""
         _, roll, pitch, yaw = self.cmd_f
-        rot = rot_z(self.yaw0) @ mat_from_xyz(roll, pitch, yaw)
+        rot = rot_z(frame_yaw) @ mat_from_xyz(roll, pitch, yaw)
         return mink.SO3.exp(correction).as_matrix() @ rot
 
     def _solve_ik(self, p: Proprio) -> None:
@@ -279,7 +319,7 @@ class ModelBasedLBC:
         q[lm.body_qpos[robot.UPPER]] = np.clip(p.q[robot.UPPER], *self._arm_range)
         self.conf.update(q)
         h = self.cmd_f[0] + self.i_h
-        rot = self._torso_target(self.i_rot)
+        rot = self._torso_target(self.i_rot, self._frame_yaw(self.conf.data))
         self.heading_task.target = self.yaw0
         self.pelvis_task.set_target(
             mink.SE3.from_rotation_and_translation(
