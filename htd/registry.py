@@ -15,6 +15,7 @@ SERVICES: dict[str, str] = {
     "hold": "services.sim.hold:HoldService",
     "teleop": "services.teleop.service:TeleopService",
     "lbc": "services.lbc.service:LBCService",
+    "lbc-exercise": "services.lbc.exercise:ExerciseService",
     "ik": "services.ik.service:IKService",
     "retarget": "services.retarget.service:RetargetService",
     "recorder": "services.recorder.service:RecorderService",

@@ -38,7 +38,8 @@ TARGETS = (("lower", m.TARGET_LOWER), ("upper", m.TARGET_UPPER), ("hand", m.TARG
 
 @dataclass(frozen=True)
 class SimConfig(ServiceConfig):
-    """rate_hz is the state publishing rate; the physics runs at physics_hz."""
+    """rate_hz is the state publishing rate; the physics runs at physics_hz. task "none": the
+    robot alone on the floor (no table, no objects), for controller tests."""
 
     rate_hz: float = 50.0
     task: str = "insert_t"
@@ -56,8 +57,9 @@ class SimConfig(ServiceConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.task not in TASKS:
-            raise ConfigError(f"task: {self.task!r}; valid: {', '.join(sorted(TASKS))}")
+        if self.task not in TASKS and self.task != "none":
+            valid = ", ".join([*sorted(TASKS), "none"])
+            raise ConfigError(f"task: {self.task!r}; valid: {valid}")
         bad = [c for c in self.cameras if c not in CAMERAS]
         if bad:
             raise ConfigError(f"cameras: {bad} unknown; valid: {', '.join(CAMERAS)}")
@@ -78,7 +80,7 @@ class SimService(Service[SimConfig]):
             PhysicsConfig(
                 model=ModelConfig(fixed_base=cfg.fixed_base),
                 render=RenderConfig(width=cfg.width, height=cfg.height),
-                task=cfg.task,
+                task=None if cfg.task == "none" else cfg.task,
             )
         )
         self.state_sched = Schedule(cfg.rate_hz, cfg.physics_hz)
