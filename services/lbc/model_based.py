@@ -18,7 +18,7 @@ Each 50 Hz tick:
    steady-state error (PD sag the model does not predict).
 
 The torso command is tracked in the pelvis heading frame (the metric's frame, metrics.py),
-after a command filter: rate limits, and for yaw also an acceleration limit.
+after a command filter (rate limits; optional acceleration limits).
 
 Velocity commands are ignored and counted (`velocity_ignored`): this backend does not walk
 (docs/lbc.md says what was tried).
@@ -60,13 +60,12 @@ class ModelBackendConfig:
     max_joint_vel: float = 3.0  # IK joint speed limit [rad/s]
     height_rate: float = 0.4  # command rate limits [m/s], [rad/s]
     angle_rate: float = 1.5  # roll, pitch
-    yaw_rate: float = 3.0
+    yaw_rate: float = 1.5
     # acceleration limits of the command filter [m/s^2], [rad/s^2]; 0: rate limit only
-    # (a fast waist-yaw swing is harmless once its start and stop are smoothed; faster roll
-    # or pitch tips the robot over: docs/lbc.md)
+    # (faster filters cut the transient error but raise the fall rate: docs/lbc.md)
     height_acc: float = 0.0
     angle_acc: float = 0.0
-    yaw_acc: float = 15.0
+    yaw_acc: float = 0.0
     dcm_gain: float = 1.5  # k in p = c_ref + (1 + k)(xi - c_ref)
     cop_margin: float = 0.015  # support polygon shrink [m]
     com_offset_x: float = 0.0  # COM target ahead of the sole midpoint [m]
