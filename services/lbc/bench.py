@@ -5,7 +5,9 @@ Several free-base robots (Physics instances, split over worker processes) run th
 command ranges (DESIGN §5) and redrawn every `resample_s`; the arms follow smooth random
 trajectories (minimum-jerk between random waypoints inside the joint limits). Metrics are
 those of `metrics.py`, averaged over every step and robot (as in the paper); a robot that
-falls is counted, reset and continues.
+falls is counted, reset and continues. The default 8 robots x 4000 steps (80 s each, 160
+segments, ~1 min here) rather than many short runs: falls build up over an episode (the
+stance degrades as feet slip), so 20 s episodes hide most of them (docs/lbc.md).
 
 `--ranges` adds the paper's stable-range sweep (`ranges.py`).
 """
@@ -142,7 +144,7 @@ def _run_envs(args: BenchArgs) -> dict[str, Any]:
 def run_bench(
     backend: str = "model",
     envs: int = 8,
-    steps: int = 1000,
+    steps: int = 4000,
     resample_s: float = 4.0,
     seed: int = 0,
     workers: int = 2,
@@ -195,7 +197,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--backend", choices=("model", "rl"), default="model")
     ap.add_argument("--checkpoint", default="")
     ap.add_argument("--envs", type=int, default=8)
-    ap.add_argument("--steps", type=int, default=1000, help="50 Hz steps per robot")
+    ap.add_argument(
+        "--steps",
+        type=int,
+        default=4000,
+        help="50 Hz steps per robot (80 s: falls build up over long episodes)",
+    )
     ap.add_argument("--resample-s", type=float, default=4.0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
