@@ -137,3 +137,29 @@ def test_command_filter_limits_speed_and_acceleration_and_lands_on_the_target() 
     assert t_h == pytest.approx(0.76, abs=0.021)
     t_y = np.argmax(X[:, 1] == target[1]) * dt  # yaw: 2.9 rad, trapezoid 0.2 s ramps at 3 rad/s
     assert 1.1 <= t_y <= 1.25
+
+
+def test_command_filter_config_and_nan_target() -> None:
+    from services.lbc.model_based import ModelBackendConfig, filter_command
+
+    with pytest.raises(ValueError, match="yaw_rate: 0.0; must be > 0"):
+        ModelBackendConfig(yaw_rate=0.0)
+    with pytest.raises(ValueError, match="angle_acc: -1.0; must be >= 0"):
+        ModelBackendConfig(angle_acc=-1.0)
+    x, v = filter_command(np.array([0.5]), np.zeros(1), np.array([np.nan]), np.array([1.0]),
+                          np.array([0.0]), 0.02)  # fmt: skip
+    assert x[0] == 0.5 and v[0] == 0.0  # held, and a finite target is followed again
+    x, v = filter_command(x, v, np.array([0.6]), np.array([1.0]), np.array([0.0]), 0.02)
+    assert x[0] == pytest.approx(0.52)
+
+
+def test_exerciser_and_empty_floor_configs() -> None:
+    from common.config import ConfigError
+    from services.lbc.exercise import ExerciseConfig
+    from services.sim.service import SimConfig
+
+    assert SimConfig(task="none").task == "none"
+    with pytest.raises(ConfigError, match="valid: insert_t, none"):
+        SimConfig(task="kitchen")
+    with pytest.raises(ConfigError, match="arm_fraction: 2.0; must be in"):
+        ExerciseConfig(arm_fraction=2.0)

@@ -17,12 +17,13 @@ Watch it with `htd echo state/base` or `htd view`; the sim's `fall` end rule
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
 from common import robot
 from common.config import ConfigError
-from common.messages import CMD_BODY, JOINTS, TARGET_UPPER, BodyCommand, UpperTarget
+from common.messages import CMD_BODY, TARGET_UPPER, BodyCommand, UpperTarget
 from common.service import Service, ServiceConfig, Tick
 
 from .bench import ArmMotion
@@ -34,9 +35,8 @@ class ExerciseConfig(ServiceConfig):
     rate_hz: float = 50.0
     seed: int = 0
     resample_s: float = 4.0
-    velocity: str = "zero"  # "zero" or "sample"
+    velocity: Literal["zero", "sample"] = "zero"
     arm_fraction: float = 0.25
-    state_hz: float = 50.0  # lockstep: tick on the state of the same step
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -61,7 +61,6 @@ class ExerciseService(Service[ExerciseConfig]):
         limits = m.jnt_range[ids][robot.UPPER]
         self.rng = np.random.default_rng(c.seed)
         self.arms = ArmMotion(self.rng, limits, c.arm_fraction)
-        self.state = self.input(JOINTS, deadline_s=0.1, sync_hz=c.state_hz)
         self.every = max(1, round(c.resample_s * c.rate_hz))
         self.commands = 0
         self.cmd = BodyCommand()

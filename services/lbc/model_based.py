@@ -84,6 +84,13 @@ class ModelBackendConfig:
     def __post_init__(self) -> None:
         if self.dt <= 0 or self.max_joint_vel <= 0:
             raise ValueError("ModelBackendConfig: dt and max_joint_vel must be > 0")
+        for key in ("height_rate", "angle_rate", "yaw_rate"):
+            if not getattr(self, key) > 0:
+                raise ValueError(f"ModelBackendConfig.{key}: {getattr(self, key)}; must be > 0")
+        for key in ("height_acc", "angle_acc", "yaw_acc"):
+            if not getattr(self, key) >= 0:
+                raise ValueError(f"ModelBackendConfig.{key}: {getattr(self, key)}; must be >= 0 "
+                                 "(0: no acceleration limit)")  # fmt: skip
 
 
 def filter_command(x: np.ndarray, v: np.ndarray, target: np.ndarray, v_max: np.ndarray,
@@ -91,6 +98,7 @@ def filter_command(x: np.ndarray, v: np.ndarray, target: np.ndarray, v_max: np.n
     """One step of the command filter, per component: towards `target` at most `v_max` fast;
     where `a_max` > 0 also with at most `a_max` acceleration, braking in time to stop on
     the target (a trapezoidal velocity profile), else at constant speed. Returns (x, v)."""
+    target = np.where(np.isfinite(target), target, x)  # a NaN target holds, never sticks
     err = target - x
     limited = a_max > 0
     a = np.where(limited, a_max, 0.0)
@@ -102,7 +110,11 @@ def filter_command(x: np.ndarray, v: np.ndarray, target: np.ndarray, v_max: np.n
     dv = np.where(limited, a_max * dt, np.inf)
     v = v + np.clip(v_want - v, -dv, dv)
     step = v * dt
-    done = np.abs(err) <= np.maximum(np.abs(step), 1e-9)  # land on the target exactly
+    # land on the target exactly: when this step would reach it, moving towards it, and
+    # slowly enough to stop (with an acceleration limit); else brake (and overshoot) as usual
+    toward = np.sign(step) == np.sign(err)
+    slow = ~limited | (np.abs(v) <= 2 * np.where(limited, a_max, 0.0) * dt)
+    done = (np.abs(err) < 1e-9) | ((np.abs(err) <= np.abs(step)) & toward & slow)
     return np.where(done, target, x + step), np.where(done, 0.0, v)
 
 

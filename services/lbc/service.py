@@ -37,6 +37,8 @@ class LBCConfig(ServiceConfig):
     else torch), "onnx" or "torch" (services/lbc/rl.py).
 
     cmd_deadline_s / state_deadline_s: input ages [s] past which they count as stale.
+    cmd_sync_hz: in lockstep, the rate of the commander's ticks to wait for (its command of
+    the same step, so a run repeats exactly); None takes the newest command there is.
     state_hz: rate the sim publishes state at (lockstep sync of the state inputs).
     """
 
@@ -45,6 +47,7 @@ class LBCConfig(ServiceConfig):
     checkpoint: str = ""
     runtime: Literal["auto", "onnx", "torch"] = "auto"
     cmd_deadline_s: float = 0.1
+    cmd_sync_hz: float | None = None
     state_deadline_s: float = 0.05
     state_hz: float = 50.0
 
@@ -81,7 +84,7 @@ class LBCService(Service[LBCConfig]):
 
     def setup(self) -> None:
         c = self.cfg
-        self.cmd_in = self.input(CMD_BODY, deadline_s=c.cmd_deadline_s)
+        self.cmd_in = self.input(CMD_BODY, deadline_s=c.cmd_deadline_s, sync_hz=c.cmd_sync_hz)
         self.joints_in = self.input(JOINTS, deadline_s=c.state_deadline_s, sync_hz=c.state_hz)
         self.base_in = self.input(BASE, deadline_s=c.state_deadline_s, sync_hz=c.state_hz)
         self.backend, self.refused = make_backend(c)
