@@ -26,9 +26,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-#: The model fields `Randomizer.world_fields` returns (physics.WORLD_FIELDS).
-_FIELDS = ("geom_friction", "body_mass", "body_subtreemass", "body_ipos", "actuator_gainprm",
-           "actuator_biasprm", "actuator_forcerange")  # fmt: skip
+from .physics import WORLD_FIELDS as _FIELDS  # the fields `world_fields` returns
 
 
 @dataclass(frozen=True)
