@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -12,15 +13,20 @@ from common import robot
 from services.lbc.backend import Proprio
 from services.lbc.commands import NEUTRAL
 from services.lbc.rl import (
+    DIGEST_KEY,
     OBS_BLOCKS,
     OBS_DIM,
+    ONNX_TOL,
     CheckpointError,
     ObsBuilder,
     RLBackend,
     expected_spec,
     load_student,
     make_policy,
+    onnx_mismatch,
+    onnx_session,
     save_student,
+    weights_digest,
 )
 
 torch = pytest.importorskip("torch")
@@ -166,9 +172,79 @@ def test_onnx_that_disagrees_with_the_weights_is_refused_or_skipped(tmp_path: Pa
         RLBackend(d, runtime="tensorrt")
 
 
+def _nudged(state: dict[str, Any]) -> dict[str, Any]:
+    """A copy of `state` with one bias one float32 step up: a near-identical stale export."""
+    b = state["net.0.bias"].clone()
+    b[0] = float(np.nextafter(np.float32(b[0]), np.float32(np.inf)))
+    return state | {"net.0.bias": b}
+
+
+def _onnx_meta(d: Path) -> dict[str, str]:
+    sess = onnx_session(d)
+    assert sess is not None
+    return dict(sess.get_modelmeta().custom_metadata_map)
+
+
+def test_weights_digest_is_stable_and_changes_with_any_weight(tmp_path: Path) -> None:
+    pol = make_policy([32, 32])
+    digest = weights_digest(pol.state_dict())
+    assert len(digest) == 64 and digest == weights_digest(pol.state_dict())
+    loaded, _ = load_student(save_student(tmp_path / "ck", pol, [32, 32]))
+    assert weights_digest(loaded.state_dict()) == digest  # through model.safetensors
+    reordered = dict(reversed(list(pol.state_dict().items())))
+    assert weights_digest(reordered) == digest  # key order does not matter
+    state = pol.state_dict()
+    assert weights_digest(_nudged(state)) != digest  # one element, one ulp
+    w = state["net.0.weight"]
+    for changed in (
+        state | {"net.0.weight": w.double()},  # dtype
+        state | {"net.0.weight": w.reshape(w.shape[1], w.shape[0])},  # shape, same bytes
+        {("x" + k if k == "obs_std" else k): v for k, v in state.items()},  # a name
+    ):
+        assert weights_digest(changed) != digest
+
+
+def test_onnx_exported_from_other_weights_is_refused_however_close(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    d, pol = _with_onnx(tmp_path)
+    assert _onnx_meta(d)[DIGEST_KEY] == weights_digest(pol.state_dict())
+    nudged = make_policy([32, 32])
+    nudged.load_state_dict(_nudged(pol.state_dict()))
+    save_student(d, nudged, [32, 32])  # re-saved weights, the old policy.onnx left behind
+    assert onnx_mismatch(onnx_session(d), nudged) < ONNX_TOL  # the numeric check would pass
+    why = r"policy.onnx does not match model.safetensors \(exported from other weights: "
+    with pytest.raises(CheckpointError, match=rf"runtime 'onnx': {why}htd_weights_sha256 "):
+        RLBackend(d, runtime="onnx")
+    with caplog.at_level("WARNING", logger="services.lbc.rl"):
+        assert RLBackend(d).runtime == "torch"  # auto: the weights, in torch
+    assert "exported from other weights" in caplog.text
+
+
+def test_onnx_without_the_digest_is_held_to_the_numeric_check(tmp_path: Path) -> None:
+    import onnx
+
+    d, pol = _with_onnx(tmp_path)
+    model = onnx.load(str(d / "policy.onnx"))  # as exported before the digest existed
+    del model.metadata_props[:]
+    onnx.save(model, str(d / "policy.onnx"))
+    assert DIGEST_KEY not in _onnx_meta(d)
+    assert RLBackend(d, runtime="onnx").runtime == "onnx"
+    nudged = make_policy([32, 32])
+    nudged.load_state_dict(_nudged(pol.state_dict()))
+    save_student(d, nudged, [32, 32])  # within ONNX_TOL: nothing tells it apart
+    assert RLBackend(d, runtime="onnx").runtime == "onnx"
+    save_student(d, make_policy([32, 32]), [32, 32])
+    with pytest.raises(CheckpointError, match=r"does not match model.safetensors \(max diff"):
+        RLBackend(d, runtime="onnx")
+    assert RLBackend(d).runtime == "torch"
+
+
 def test_the_shipped_student_runs_on_onnx_runtime_by_default() -> None:
     be = RLBackend("training/lbc/checkpoints/student")
     assert be.runtime == "onnx"
+    digest = _onnx_meta(Path(be.checkpoint))[DIGEST_KEY]
+    assert digest == weights_digest(be.policy.state_dict())  # exported with it
 
 
 def test_auto_runtime_falls_back_to_torch_without_onnxruntime(

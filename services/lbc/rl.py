@@ -26,17 +26,24 @@ Runtime (`RLBackend(runtime=...)`): "onnx" runs the checkpoint's `policy.onnx` (
 training next to the weights) in ONNX Runtime, "torch" runs the weights in PyTorch, "auto"
 (default) takes ONNX Runtime when the checkpoint has `policy.onnx`, since it is the faster
 of the two here (`python -m services.lbc.bench_runtime`: ~12 against ~50 us a call at batch
-1 on one thread). The weights and spec are validated either way, and the ONNX graph must
-give the weights' actions (to `ONNX_TOL` on probe observations); an ONNX file that does not is
-refused under "onnx" and skipped, with a warning, under "auto".
+1 on one thread). The weights and spec are validated either way, and policy.onnx must be
+the export of these weights: training stores `weights_digest` of the weights it exported in
+the ONNX model's metadata (`DIGEST_KEY`), and a file whose digest differs from the loaded
+weights' is refused, however close its actions. Files without the digest (older exports)
+are held to the numeric check alone; files with a matching digest get it too, as a second
+guard (it is cheap and catches a graph that does not compute this MLP): the graph must give
+the weights' actions to `ONNX_TOL` on probe observations. An ONNX file that fails either
+check is refused under "onnx" and skipped, with a warning, under "auto".
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
 from collections import deque
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
@@ -58,6 +65,8 @@ RUNTIMES: Final = ("auto", "onnx", "torch")
 #: largest |action| difference allowed between policy.onnx and the weights (float32 graph
 #: optimisations give ~4e-5 on the shipped student; other weights give ~0.1 and more)
 ONNX_TOL: Final = 1e-3
+#: policy.onnx metadata key holding `weights_digest` of the weights it was exported from
+DIGEST_KEY: Final = "htd_weights_sha256"
 log = logging.getLogger(__name__)
 PROPRIO_BLOCKS: Final = (("ang_vel", 3), ("gravity", 3), ("q", 15), ("dq", 15), ("action", 15))
 OBS_BLOCKS: Final = (
@@ -199,6 +208,21 @@ def load_student(directory: str | os.PathLike[str]) -> tuple[torch.nn.Module, di
     return policy.eval(), meta["spec"]
 
 
+def weights_digest(state: Mapping[str, torch.Tensor]) -> str:
+    """sha256 (hex) of a state dict: for each tensor in sorted key order, its key, dtype and
+    shape (one JSON line), then its raw bytes (C order, on the CPU). The same weights give
+    the same digest whichever module or file they come from; any changed element, dtype,
+    shape or name changes it."""
+    import torch
+
+    h = hashlib.sha256()
+    for key in sorted(state):
+        t = state[key].detach().cpu().contiguous()
+        h.update(json.dumps([key, str(t.dtype), list(t.shape)]).encode() + b"\n")
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
 def onnx_session(directory: str | os.PathLike[str], threads: int = 1) -> Any | None:
     """An ONNX Runtime session on the checkpoint's policy.onnx (CPU, `threads` intra-op and 1
     inter-op thread, all graph optimisations); None when the file is missing. Raises
@@ -312,8 +336,8 @@ class RLBackend:
             sess = onnx_session(self.checkpoint, threads)
             if sess is None:
                 why = f"no {ONNX_FILE}"
-            elif (err := onnx_mismatch(sess, self.policy)) > ONNX_TOL:
-                sess, why = None, f"{ONNX_FILE} does not match {WEIGHTS_FILE} (max diff {err:.3g})"
+            elif why := self._onnx_mismatch(sess):
+                sess = None
         except CheckpointError as e:
             why = str(e)
         if sess is None:
@@ -322,6 +346,16 @@ class RLBackend:
             log.warning("lbc rl: %s: %s; running the weights in torch", self.checkpoint, why)
             return
         self._run, self.runtime = sess.run, "onnx"
+
+    def _onnx_mismatch(self, sess: Any) -> str:
+        """Why `sess` is not the export of the loaded weights ("" when it is)."""
+        stored = sess.get_modelmeta().custom_metadata_map.get(DIGEST_KEY)
+        if stored is not None and stored != (have := weights_digest(self.policy.state_dict())):
+            return (f"{ONNX_FILE} does not match {WEIGHTS_FILE} (exported from other weights: "
+                    f"{DIGEST_KEY} {stored[:12]}... != {have[:12]}...)")  # fmt: skip
+        if (err := onnx_mismatch(sess, self.policy)) > ONNX_TOL:
+            return f"{ONNX_FILE} does not match {WEIGHTS_FILE} (max diff {err:.3g})"
+        return ""
 
     def reset(self, p: Proprio) -> None:
         self.obs.reset(p)

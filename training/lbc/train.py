@@ -262,19 +262,28 @@ def save_student_run(d: Path, dag: Dagger, meta: dict[str, Any], onnx: bool = Fa
 
 
 def export_onnx(policy: torch.nn.Module, path: Path) -> bool:
-    """policy.onnx (input "obs" (B, 160), output "action" (B, 15)); False without onnx."""
+    """policy.onnx (input "obs" (B, 160), output "action" (B, 15)), with `rl.weights_digest`
+    of the exported weights in its metadata under `rl.DIGEST_KEY` (the rl backend refuses it
+    beside other weights); False without onnx."""
     try:
-        import onnx  # noqa: F401
+        import onnx
     except ImportError:
         return False
     try:
         for name in ("onnx_ir", "onnxscript"):  # their INFO lines flood the training log
             logging.getLogger(name).setLevel(logging.WARNING)
+        digest = rl.weights_digest(policy.state_dict())
+        tmp = path.with_name(path.name + ".tmp")
         batch = torch.export.Dim("batch")
-        torch.onnx.export(policy.eval(), (torch.zeros(2, rl.OBS_DIM),), str(path),
+        torch.onnx.export(policy.eval(), (torch.zeros(2, rl.OBS_DIM),), str(tmp),
                           input_names=["obs"], output_names=["action"], verbose=False,
                           dynamic_shapes={"obs": {0: batch}}, dynamo=True,
                           external_data=False)  # fmt: skip
+        model = onnx.load(str(tmp))
+        props = {p.key: p.value for p in model.metadata_props} | {rl.DIGEST_KEY: digest}
+        onnx.helper.set_model_props(model, props)
+        onnx.save(model, str(tmp))
+        os.replace(tmp, path)
     except Exception as e:  # noqa: BLE001 (export is optional; the safetensors is the product)
         log.warning("ONNX export failed: %s", e)
         return False
