@@ -2,7 +2,10 @@
 
 The supervisor runs in a thread of this process; this thread watches the sim's episode
 events and prints each finished episode's success and score, with a progress bar, until N
-episodes have ended, then stops everything.
+episodes have ended, then stops everything. The sim is told to hold after N episodes
+(`sim.episodes`), so that no episode N + 1 starts and leaves a cut-short file; a run stopped
+early (Ctrl-C, timeout) names the episode it cut short, whose file the recorder marks
+`complete = false`.
 """
 
 from __future__ import annotations
@@ -34,13 +37,31 @@ def _with_overrides(profile: Profile, over: dict[str, dict[str, Any]]) -> Profil
     return dataclasses.replace(profile, service=services)
 
 
+def check_task(task: str) -> None:
+    """`--task` of collect and eval: a scene with a success test. The sim's "none" (the
+    empty floor) has none, so its episodes could only time out."""
+    from services.sim.tasks import TASKS
+
+    if task not in TASKS:
+        what = "the empty floor, with nothing to do" if task == "none" else "not a task"
+        raise ConfigError(f"--task: {task!r} is {what}; valid: {', '.join(sorted(TASKS))}")
+
+
 def build_profile(
-    profile: str, task: str, seed: int, out: str, replay: str | None, overrides: list[str]
+    profile: str,
+    task: str,
+    seed: int,
+    out: str,
+    replay: str | None,
+    overrides: list[str],
+    episodes: int = 0,
 ) -> Profile:
+    """The collect profile with the run's task, seed, output folder and episode count
+    (`episodes` = 0: the sim never holds)."""
     base = load_profile(profile)
     names = {s.name for s in base.service}
     defaults: dict[str, dict[str, Any]] = {
-        "sim": {"task": task, "seed": seed},
+        "sim": {"task": task, "seed": seed, "episodes": episodes},
         "recorder": {"out_dir": str(Path(out).resolve())},
         "teleop": {"task": task},
     }
@@ -54,6 +75,12 @@ def build_profile(
     p = _with_overrides(base, over)
     check_service_configs(p)
     return p
+
+
+def cut_short(started: dict[int, int], results: list[dict[str, Any]]) -> dict[int, int]:
+    """The episodes (-> seed) that started but did not finish during the run."""
+    finished = {r["episode"] for r in results}
+    return {e: s for e, s in started.items() if e not in finished}
 
 
 def _bar(done: int, total: int, width: int = 24) -> str:
@@ -74,10 +101,12 @@ def collect_main(
 ) -> int:
     if episodes < 1:
         raise ConfigError(f"--episodes: {episodes} must be >= 1")
-    prof = build_profile(profile, task, seed, out, replay, overrides or [])
+    check_task(task)
+    prof = build_profile(profile, task, seed, out, replay, overrides or [], episodes)
     Path(out).mkdir(parents=True, exist_ok=True)
     sup = Supervisor(prof)
     results: list[dict[str, Any]] = []
+    started: dict[int, int] = {}  # episode -> seed, from the start events
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -92,6 +121,8 @@ def collect_main(
                 print("collect: timed out", file=sys.stderr)
                 break
             ev = events.recv(timeout=0.2)
+            if ev is not None and int(ev.event) == 0:
+                started[int(ev.episode)] = int(ev.seed)
             if ev is None or int(ev.event) != 1 or text(ev.reason) == "shutdown":
                 continue
             r = {
@@ -111,11 +142,19 @@ def collect_main(
             )
         sup.stop()
         thread.join(timeout=60)
+    cut = cut_short(started, results)
+    for episode, ep_seed in cut.items():
+        print(
+            f"collect: episode {episode} (seed {ep_seed}) was cut short by the stop; its file "
+            "is marked complete = false (training skips it by default)",
+            file=sys.stderr,
+        )
     n_ok = sum(r["success"] for r in results)
     summary = {
         "task": task,
         "episodes": len(results),
         "success_rate": n_ok / len(results) if results else 0.0,
+        "cut_short": len(cut),
         "out": out,
         "per_episode": results,
     }

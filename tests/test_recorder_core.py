@@ -199,6 +199,21 @@ def test_stopping_mid_episode_closes_the_file_as_incomplete(tmp_path: Path) -> N
     assert ep["complete"] == "false" and ep["reason"] == "recorder stopped"
 
 
+def test_an_episode_the_sim_stopped_on_shutdown_is_marked_incomplete(tmp_path: Path) -> None:
+    """The sim ends the episode it is in with reason "shutdown" when stopped: cut short, so
+    `complete = false` (training's default `episodes = complete` skips it); kept on disk."""
+    rec, feed = recorder(tmp_path)
+    feed.start()
+    feed.put(m.CMD_BODY, m.BodyCommand())
+    feed.stop(success=False, score=0.0, reason="shutdown")
+    rec.close()
+    assert len(rec.files) == 1 and rec.files[0].exists()
+    msgs, meta = contents(rec.files[0])
+    assert len(msgs) == 3
+    ep = meta["episode"][0]
+    assert ep["complete"] == "false" and ep["reason"] == "shutdown"
+
+
 @pytest.fixture
 def tiny_disk(tmp_path: Path) -> Iterator[Path]:
     """A 1 MiB tmpfs (needs root and mount rights; skipped otherwise)."""

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import subprocess
+import threading
 import time
 
 import numpy as np
+import pytest
 
 from common import messages as m
 from common import robot
 from common.bus import BusConfig, ZenohBus
+from common.config import ConfigError
 from common.membus import MemBus
 from common.wire import text
 from services.sim.service import SimConfig, SimService
@@ -85,6 +88,52 @@ def test_reset_request_and_nan_state_end_the_episode() -> None:
     got = [(int(e.event), int(e.seed), text(e.reason)) for e in iter(events.try_recv, None)]
     assert got == [(1, 0, "request"), (0, 42, ""), (1, 42, "nan"), (0, 43, "")]
     assert sim.physics.healthy
+
+
+def test_a_reset_request_switches_to_the_empty_floor_and_back() -> None:
+    """ResetRequest.task as in the config: "none" is the empty floor (no table, no objects)."""
+    sim, bus = make_sim()
+    events = bus.subscriber(m.EPISODE, mode="fifo")
+    reset = bus.publisher(m.SIM_RESET)
+    reset.put(m.ResetRequest(task="none", seed=5), sim_ns=0)
+    sim.sim_step()
+    assert sim.physics.task_name is None and sim.physics.privileged_state() == {}
+    reset.put(m.ResetRequest(task="kitchen", seed=6), sim_ns=0)  # unknown: the floor stays
+    sim.sim_step()
+    assert sim.physics.task_name is None
+    reset.put(m.ResetRequest(task="insert_t", seed=7), sim_ns=0)
+    sim.sim_step()
+    assert sim.physics.task_name == "insert_t" and "block_pos" in sim.physics.privileged_state()
+    starts = [(int(e.seed), text(e.task)) for e in iter(events.try_recv, None) if e.event == 0]
+    assert starts == [(5, ""), (6, ""), (7, "insert_t")]
+    sim.teardown()
+
+
+def test_with_episodes_set_the_sim_holds_after_the_last_one() -> None:
+    """`htd collect` sets `episodes` = N: episode N + 1 never starts (its recording would be
+    cut short when the run stops), the loop stops stepping, and stopping ends nothing more."""
+    with pytest.raises(ConfigError, match="episodes: -1 must be >= 0"):
+        SimConfig(episodes=-1)
+    bus = MemBus()
+    cfg = SimConfig(clock="lockstep", cameras=(), episodes=2, episode_s=0.05, end_on=(),
+                    bus=BusConfig(rendezvous=""))  # fmt: skip
+    sim = SimService(cfg, bus)
+    sim.setup()
+    events = bus.subscriber(m.EPISODE, mode="fifo")
+    loop = threading.Thread(target=sim.loop, args=(None,))
+    loop.start()
+    try:
+        assert wait_for(lambda: sim.done, timeout=60)
+        steps = sim.step_index
+        time.sleep(0.2)
+        assert sim.step_index == steps, "held: no more physics steps"
+        assert "done=2/2" in sim.detail()
+    finally:
+        sim.stop()
+        loop.join(timeout=10)
+        sim.teardown()
+    got = [(int(e.event), int(e.seed), text(e.reason)) for e in iter(events.try_recv, None)]
+    assert got == [(0, 0, ""), (1, 0, "timeout"), (0, 1, ""), (1, 1, "timeout")]
 
 
 def test_sim_and_a_controller_in_lockstep_as_processes(procs, rendezvous) -> None:

@@ -5,8 +5,10 @@ disturbance (`services.lbc.bench`) through the real services and processes. Each
 publishes
 
 - `cmd/body`: a command drawn uniformly from the command ranges (DESIGN §5), redrawn every
-  `resample_s`; with `velocity = "zero"` (default: the `model` backend does not walk) the
-  base velocity stays 0, with "sample" it is drawn like the other fields;
+  `resample_s` and at the start of each episode (after a fall the sim resets the robot and
+  starts one: the command that made it fall does not run on); with `velocity = "zero"`
+  (default: the `model` backend does not walk) the base velocity stays 0, with "sample" it
+  is drawn like the other fields;
 - `target/upper`: minimum-jerk moves between random arm postures within `arm_fraction` of
   each joint's range around the default pose (the role IK has in teleoperation).
 
@@ -23,7 +25,7 @@ import numpy as np
 
 from common import robot
 from common.config import ConfigError
-from common.messages import CMD_BODY, TARGET_UPPER, BodyCommand, UpperTarget
+from common.messages import CMD_BODY, TARGET_UPPER, BodyCommand, EpisodeEvent, UpperTarget
 from common.service import Service, ServiceConfig, Tick
 
 from .bench import ArmMotion
@@ -62,9 +64,17 @@ class ExerciseService(Service[ExerciseConfig]):
         self.rng = np.random.default_rng(c.seed)
         self.arms = ArmMotion(self.rng, limits, c.arm_fraction)
         self.every = max(1, round(c.resample_s * c.rate_hz))
+        self.next_draw = 0  # tick of the next command
+        self.drawn_ns = -1  # sim time of the tick the command was drawn at [ns]
         self.commands = 0
         self.cmd = BodyCommand()
         self.upper = UpperTarget()
+
+    def episode_started(self, event: EpisodeEvent) -> None:
+        """A new episode (the first, or the sim's reset after a fall): a new command at this
+        tick, unless the current one was drawn at or after the episode's start."""
+        if event.sim_ns > self.drawn_ns:
+            self.next_draw = self.ticks
 
     def _draw(self) -> None:
         c = sample_command(self.rng, LOW, HIGH)
@@ -74,8 +84,9 @@ class ExerciseService(Service[ExerciseConfig]):
         self.commands += 1
 
     def step(self, tick: Tick) -> None:
-        if tick.n % self.every == 0:
+        if tick.n >= self.next_draw:
             self._draw()
+            self.next_draw, self.drawn_ns = tick.n + self.every, tick.sim_ns
         self.upper.q[:] = self.arms(tick.n / self.cfg.rate_hz)
         self.publish(CMD_BODY, self.cmd)
         self.publish(TARGET_UPPER, self.upper)

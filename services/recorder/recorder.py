@@ -6,9 +6,11 @@ The service (`service.py`) and `htd record` (`cli.py`) drain a zenoh FIFO into i
 
 Files (split = "episode"): an `episode` start event opens
 `<out>/<task>_<seed>_<episode>_<UTC time>.mcap`; the stop event is written into it, then
-its metadata, and it is closed. Messages outside an episode are *held* for up to `hold_s`
-and written at the beginning of the next episode's file (before its start event); older
-ones are dropped and counted (`held_dropped`). split = "none": one file for the session.
+its metadata, and it is closed; an episode cut short (no stop event before the recorder
+stops, or the sim's "shutdown" stop) is marked `complete = false`. Messages outside an
+episode are *held* for up to `hold_s` and written at the beginning of the next episode's
+file (before its start event); older ones are dropped and counted (`held_dropped`).
+split = "none": one file for the session.
 
 A write that fails (`OSError`: full disk, I/O error) stops recording: one error log line,
 `error` set (shown by `htd ps`), the file kept readable up to its last completed chunk,
@@ -40,6 +42,8 @@ if TYPE_CHECKING:
     from .service import RecorderConfig
 
 log = logging.getLogger("htd.recorder")
+
+SHUTDOWN = "shutdown"  # the sim's stop reason for the episode it was in when stopped
 
 
 class Held(NamedTuple):
@@ -279,12 +283,13 @@ class Recorder:
     def _episode_meta(self, stop: EpisodeEvent | None, reason: str) -> dict[str, str]:
         start = self._start[0] if self._start is not None else None
         ev = start if start is not None else stop  # the file is named after the start
+        complete = stop is not None and start is not None and reason != SHUTDOWN
         meta = {
             "task": text(ev.task) if ev is not None else "",
             "seed": str(int(ev.seed)) if ev is not None else "",
             "episode": str(int(ev.episode)) if ev is not None else "",
             "operator": self.cfg.operator,
-            "complete": str(stop is not None and start is not None).lower(),
+            "complete": str(complete).lower(),
             "success": str(stop is not None and bool(stop.success)).lower(),
             "score": repr(float(stop.score)) if stop is not None else "",
             "reason": reason,

@@ -77,10 +77,13 @@ class Physics:
     def reset(self, seed: int, task: str | None = None) -> None:
         """Start an episode: default pose, hands open, task objects randomized from `seed`.
 
-        A `task` other than the loaded one rebuilds the model (about a second).
+        task: a scene name, "none" for the robot alone on the floor, or None to keep the
+        loaded one. A task other than the loaded one rebuilds the model (about a second).
         """
-        if task is not None and task != self.task_name:
-            self._load(task)
+        if task is not None:
+            name = None if task == "none" else task
+            if name != self.task_name:
+                self._load(name)
         m, d, ix = self.model, self.data, self.index
         mujoco.mj_resetData(m, d)
         rng = np.random.default_rng(seed)

@@ -7,6 +7,10 @@ newest valid joint targets, step the physics, and handle the episode (success, t
 fall, NaN state, reset requests). A controller that misses its lockstep deadline or goes
 stale in realtime leaves the last valid targets in place (the stale-command rule), and is
 named in `htd ps`.
+
+A `sim/reset` request names its task as the config does (a name in TASKS, or "none" for
+the empty floor), or "" to keep the loaded one. With `episodes` = N the sim holds (steps no
+more) once N episodes have ended, so that `htd collect` leaves no episode cut short.
 """
 
 from __future__ import annotations
@@ -54,6 +58,7 @@ class SimConfig(ServiceConfig):
     target_deadline_s: float = 0.1  # older targets count as stale (held, not extrapolated)
     episode_s: float = 60.0
     end_on: tuple[Literal["success", "fall"], ...] = ("success", "fall")
+    episodes: int = 0  # after this many episodes end (not by request), hold; 0: no limit
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -67,6 +72,8 @@ class SimConfig(ServiceConfig):
             raise ConfigError("physics_hz: the sim's physics runs at 200 Hz; valid: 200")
         if self.camera_hz <= 0 or self.camera_hz > self.physics_hz:
             raise ConfigError(f"camera_hz: {self.camera_hz} must be in (0, {self.physics_hz}]")
+        if self.episodes < 0:
+            raise ConfigError(f"episodes: {self.episodes} must be >= 0 (0: no limit)")
 
 
 class SimService(Service[SimConfig]):
@@ -100,12 +107,18 @@ class SimService(Service[SimConfig]):
         self._msgs = _Messages()
         self.step_index = 0
         self.episode = -1
+        self.finished = 0  # episodes ended by the episode rules (not by a request)
         self.seed = cfg.seed
         self.missing: dict[str, int] = {}
         self.rtf = 0.0
 
+    @property
+    def done(self) -> bool:
+        """All of `episodes` have ended: no new episode starts, the loop holds."""
+        return 0 < self.cfg.episodes <= self.finished
+
     def teardown(self) -> None:
-        if self.episode >= 0:
+        if self.episode >= 0 and not self.done:
             self._end_episode("shutdown")
         self.physics.close()
 
@@ -118,6 +131,7 @@ class SimService(Service[SimConfig]):
             f"ep={self.episode} seed={self.seed} t={self.physics.time:.2f}s "
             f"rtf={self.rtf:.2f} rejected={rej} clamped={clamp}"
             + (f" missing={miss}" if miss else "")
+            + (f" done={self.finished}/{self.cfg.episodes}" if self.done else "")
             + (" " + super().detail()).rstrip()
         )
 
@@ -138,6 +152,10 @@ class SimService(Service[SimConfig]):
         clock = RateClock(self.cfg.physics_hz) if self.driver is None else None
         t_wall, s_wall = time.perf_counter(), 0
         while not self.stopping and (max_ticks is None or self.ticks < max_ticks):
+            if self.done:  # no new episode: hold (not exit, or the supervisor restarts it)
+                time.sleep(0.05)
+                self.maybe_publish_status()
+                continue
             if clock is not None:
                 clock.wait()
             self.sim_step()
@@ -196,6 +214,8 @@ class SimService(Service[SimConfig]):
     # -- episodes ---------------------------------------------------------------------------
 
     def _episode_rules(self, healthy: bool) -> None:
+        if self.done:
+            return
         while (req := self.reset_in.try_recv()) is not None:
             task = text(req.task)
             self._end_episode("request")
@@ -214,6 +234,10 @@ class SimService(Service[SimConfig]):
             self._end_episode("timeout")
         else:
             return
+        self.finished += 1
+        if self.done:
+            log.info("all %d episodes done; holding until stopped", self.cfg.episodes)
+            return
         self._start_episode(self.seed + 1)
 
     def _fallen(self) -> bool:
@@ -222,11 +246,11 @@ class SimService(Service[SimConfig]):
     def _start_episode(self, seed: int, task: str | None = None) -> None:
         self.seed = seed
         self.episode += 1
-        if task and task not in TASKS:
+        if task and task not in TASKS and task != "none":
             log.warning(
                 "reset request for unknown task %r ignored; valid: %s",
                 task,
-                ", ".join(sorted(TASKS)),
+                ", ".join([*sorted(TASKS), "none"]),
             )
             task = None
         self.physics.reset(seed, task)
