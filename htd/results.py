@@ -5,8 +5,9 @@
 Stages, each skipped when its output is already there (so a killed run resumes; the
 evaluation per seed):
 
-1. collect: `htd collect` until OUT/recordings holds `--demos` episode files (new
-   episodes continue the seeds where the last ones stopped);
+1. collect: `htd collect` until OUT/recordings holds `--demos` complete episodes (the
+   recorder's `complete` flag; a file cut short does not count, and its seed is collected
+   again): the seeds from `--collect-seed` on that no complete episode has;
 2. train: `htd train --preset P` for every preset on the successful episodes, resumed
    from OUT/runs/P/latest until it reaches `--steps`;
 3. eval: `htd eval` of each OUT/runs/P/latest on the same held-out seeds (evaluation
@@ -104,6 +105,25 @@ def episode_files(rec: Path) -> list[Path]:
     return sorted(p for p in rec.rglob("*.mcap") if not p.name.endswith(".foxglove.mcap"))
 
 
+def complete_episodes(rec: Path) -> list[dict[str, str]]:
+    """The recorder's `episode` metadata of each file under `rec` marked `complete = true`.
+    A file cut short is marked false; one the recorder did not close (killed, crashed) has
+    no such record; one that cannot be read is left out as well."""
+    from mcap.exceptions import McapError
+
+    from training.episodes import read_metadata
+
+    out = []
+    for path in episode_files(rec):
+        try:
+            meta = read_metadata(path).get("episode", {})
+        except (McapError, OSError):
+            continue
+        if meta.get("complete") == "true":
+            out.append(meta)
+    return out
+
+
 def run_step(run: Path) -> int:
     """The step of run/latest (0 if there is none)."""
     latest = run / "latest"
@@ -112,15 +132,34 @@ def run_step(run: Path) -> int:
     return int(latest.resolve().name.removeprefix("step_"))
 
 
+def collect_runs(done: list[int], demos: int, first: int) -> list[tuple[int, int]]:
+    """(first seed, episodes) of the `htd collect` runs that bring the complete episodes,
+    of seeds `done`, up to `demos`: the seeds from `first` on that none of them has (so a
+    cut-short episode's seed is collected again), in runs of consecutive seeds."""
+    taken = set(done)
+    seeds: list[int] = []
+    seed = first
+    while len(seeds) < demos - len(done):
+        if seed not in taken:
+            seeds.append(seed)
+        seed += 1
+    runs: list[tuple[int, int]] = []
+    for seed in seeds:
+        if runs and runs[-1][0] + runs[-1][1] == seed:
+            runs[-1] = (runs[-1][0], runs[-1][1] + 1)
+        else:
+            runs.append((seed, 1))
+    return runs
+
+
 def collect(args: argparse.Namespace, out: Path, state: State) -> None:
     rec = out / "recordings"
-    have = len(episode_files(rec)) if rec.exists() else 0
-    if have >= args.demos:
-        return
-    cmd = htd("collect", "--task", args.task, "--episodes", str(args.demos - have),
-              "--out", str(rec), "--seed", str(args.collect_seed + have),
-              *sum((["--set", s] for s in args.collect_set), []))  # fmt: skip
-    _run(state, "collect", cmd)
+    done = [int(e["seed"]) for e in complete_episodes(rec)]
+    for seed, episodes in collect_runs(done, args.demos, args.collect_seed):
+        cmd = htd("collect", "--task", args.task, "--episodes", str(episodes),
+                  "--out", str(rec), "--seed", str(seed),
+                  *sum((["--set", s] for s in args.collect_set), []))  # fmt: skip
+        _run(state, "collect", cmd)
 
 
 def train(args: argparse.Namespace, out: Path, state: State, preset: str) -> None:
@@ -232,20 +271,13 @@ def _eval(args: argparse.Namespace, out: Path, state: State, preset: str, dest: 
 
 
 def data_summary(rec: Path) -> dict[str, Any]:
-    """Episode count, successes and total sim duration of the recordings (from their events)."""
-    from training.episodes import _window
-
-    n = ok = partial = 0
-    seconds = 0.0
-    for path in episode_files(rec):
-        start, stop, info = _window(path)
-        if start is None or stop is None:  # e.g. the episode begun as collection stopped
-            partial += 1
-            continue
-        n += 1
-        ok += bool(info.get("success"))
-        seconds += (stop - start) / 1e9
-    return {"episodes": n, "successes": ok, "sim_seconds": round(seconds, 1), "partial": partial}
+    """Count, successes and total sim duration of the complete episodes (from the recorder's
+    metadata); `partial`: the other files (cut short, e.g. by the sim's shutdown)."""
+    done = complete_episodes(rec)
+    seconds = sum(int(e["stop_sim_ns"]) - int(e["start_sim_ns"]) for e in done) / 1e9
+    return {"episodes": len(done), "successes": sum(e.get("success") == "true" for e in done),
+            "sim_seconds": round(seconds, 1),
+            "partial": len(episode_files(rec)) - len(done)}  # fmt: skip
 
 
 def _ends(per_episode: list[dict[str, Any]]) -> str:

@@ -19,6 +19,7 @@ from services.policy.eval import (
     table,
 )
 from services.policy.synthetic import random_checkpoint
+from training.episodes import read_metadata
 from training.models import preset
 from training.synthetic import tiny_model
 
@@ -38,7 +39,7 @@ def test_eval_seeds_are_disjoint_from_collection_seeds() -> None:
 
 
 def test_the_eval_profile_puts_the_policy_in_teleops_place(tmp_path: Path) -> None:
-    p = build_eval_profile("insert_t", str(tmp_path), EVAL_SEED0 + 4,
+    p = build_eval_profile("insert_t", str(tmp_path), [EVAL_SEED0 + 4, EVAL_SEED0 + 1],
                            overrides=["sim.episode_s=2.0", "bus.rendezvous=tcp/127.0.0.1:7999"],
                            record=str(tmp_path / "rec"))  # fmt: skip
     specs = {s.name: s for s in p.service}
@@ -47,11 +48,14 @@ def test_the_eval_profile_puts_the_policy_in_teleops_place(tmp_path: Path) -> No
     sim = p.resolved(specs["sim"])
     assert sim["required"] == {"policy": 50.0, "lbc": 50.0, "ik": 50.0, "retarget": 50.0}
     assert sim["seed"] == EVAL_SEED0 + 4 and sim["episode_s"] == 2.0
+    # the sim runs the seeds in turn and holds after the last (no requests, no episode
+    # after it: a recording holds exactly the evaluated episodes)
+    assert sim["seeds"] == [EVAL_SEED0 + 4, EVAL_SEED0 + 1] and sim["episodes"] == 2
     assert p.resolved(specs["policy"])["checkpoint"] == str(tmp_path.resolve())
     assert "recorder" in specs["policy"].after
     assert p.bus.rendezvous == "tcp/127.0.0.1:7999"
     with pytest.raises(ConfigError, match="no service 'teleop'"):
-        build_eval_profile("insert_t", str(tmp_path), EVAL_SEED0, overrides=["teleop.task=x"])
+        build_eval_profile("insert_t", str(tmp_path), [EVAL_SEED0], overrides=["teleop.task=x"])
 
 
 def test_summary_and_table() -> None:
@@ -66,16 +70,17 @@ def test_summary_and_table() -> None:
 
 
 @pytest.mark.slow
-def test_eval_end_to_end_with_compare_and_reset_requests(
+def test_eval_end_to_end_with_compare_and_recording(
     tmp_path: Path, rendezvous: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
     cfg = preset("htd", **tiny_model())
     a = random_checkpoint(tmp_path / "a", cfg, seed=0)
     b = random_checkpoint(tmp_path / "b", cfg, seed=1)
-    seeds = [EVAL_SEED0 + 5, EVAL_SEED0 + 2]  # not consecutive: the second one is requested
+    seeds = [EVAL_SEED0 + 5, EVAL_SEED0 + 2]  # not consecutive
     over = ["sim.episode_s=0.3", f"bus.rendezvous={rendezvous}"]
+    rec = tmp_path / "rec"
     rc = eval_main("insert_t", None, seeds=seeds, as_json=True, compare=[str(a), str(b)],
-                   overrides=over, timeout_s=240)  # fmt: skip
+                   overrides=over, timeout_s=240, record=str(rec))  # fmt: skip
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert rc == 0, out
     assert out["seeds"] == seeds and len(out["results"]) == 2
@@ -83,3 +88,8 @@ def test_eval_end_to_end_with_compare_and_reset_requests(
         assert [e["seed"] for e in r["per_episode"]] == seeds
         assert all(e["reason"] in ("timeout", "fallen", "done") for e in r["per_episode"])
         assert 0.0 <= r["success_rate"] <= 1.0 and "error" not in r
+    # the recording: one complete file per evaluated episode, none cut short or extra
+    files = sorted(p for p in rec.rglob("*.mcap") if not p.name.endswith(".foxglove.mcap"))
+    meta = [read_metadata(f)["episode"] for f in files]
+    assert sorted(int(e["seed"]) for e in meta) == sorted(seeds * 2), meta
+    assert all(e["complete"] == "true" and e["operator"] == "policy" for e in meta), meta

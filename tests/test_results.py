@@ -3,13 +3,35 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from common import messages as m
 from htd import results
 from services.policy.eval import summarize
+from training.synthetic import EpisodeWriter
+
+
+def _episode(rec: Path, seed: int, complete: bool = True, success: bool = True,
+             seconds: float = 2.0) -> Path:  # fmt: skip
+    """A file as the recorder closes it: the start and stop events and the `episode`
+    metadata; `complete = False`: the episode the sim's shutdown stopped (cut short)."""
+    path = rec / f"insert_t_{seed}.mcap"
+    reason = "done" if complete else "shutdown"
+    stop_ns = int(seconds * 1e9)
+    ev = {"task": b"insert_t", "seed": seed, "episode": seed}
+    with EpisodeWriter(path) as w:
+        w.write(m.EPISODE, m.EpisodeEvent(event=0, **ev), 0)
+        w.write(m.EPISODE, m.EpisodeEvent(event=1, success=int(success), score=float(success),
+                                          reason=reason.encode(), **ev), stop_ns)  # fmt: skip
+        w.metadata("episode", {"task": "insert_t", "seed": str(seed), "episode": str(seed),
+                               "complete": str(complete).lower(),
+                               "success": str(success).lower(), "reason": reason,
+                               "start_sim_ns": "0", "stop_sim_ns": str(stop_ns)})  # fmt: skip
+    return path
 
 
 def _fake_run(calls: list[list[str]], logs: list[Path] | None = None) -> Any:
@@ -43,8 +65,8 @@ def test_stages_resume_where_their_outputs_stop(tmp_path: Path, monkeypatch: Any
     rec = out / "recordings"
     rec.mkdir(parents=True)
     for i in range(3):  # 3 of 5 episodes already collected
-        (rec / f"ep{i}.mcap").write_bytes(b"")
-    (rec / "ep0.foxglove.mcap").write_bytes(b"")  # copies do not count
+        _episode(rec, i)
+    shutil.copyfile(rec / "insert_t_0.mcap", rec / "ep0.foxglove.mcap")  # copies do not count
     run_dir = out / "runs" / "act"
     (run_dir / "step_0000040").mkdir(parents=True)
     (run_dir / "latest").symlink_to("step_0000040")  # half trained
@@ -76,12 +98,52 @@ def test_stages_resume_where_their_outputs_stop(tmp_path: Path, monkeypatch: Any
     (run_dir / "step_0000080").mkdir()
     (run_dir / "latest").symlink_to("step_0000080")
     for i in range(3, 5):
-        (rec / f"ep{i}.mcap").write_bytes(b"")
+        _episode(rec, i)
     assert results.main(argv) == 0
     assert [c[:2] for c in calls] == [["eval", "--task"]] and "runs/act/latest" in calls[0][4]
     calls.clear()
     assert results.main(argv) == 0
     assert calls == []
+
+
+def test_cut_short_files_do_not_count_and_their_seeds_are_collected_again(
+    tmp_path: Path, monkeypatch: Any
+) -> None:
+    """Seeds 0, 1 and 3 complete; 2 and 4 cut short (4 as an older `htd collect` left
+    episode N + 1; 2 as a resume that counted it then went on from seed 3 would leave)."""
+    out = tmp_path / "res"
+    rec = out / "recordings"
+    rec.mkdir(parents=True)
+    for seed in range(5):
+        _episode(rec, seed, complete=seed not in (2, 4))
+    (rec / "killed.mcap").write_bytes(b"")  # the recorder never closed it: no metadata
+    calls: list[list[str]] = []
+    monkeypatch.setattr(results, "_run", _fake_run(calls))
+    argv = ["--out", str(out), "--demos", "5", "--presets", "act", "--stages", "collect",
+            "--doc", str(tmp_path / "r.md")]  # fmt: skip
+    assert results.main(argv) == 0
+    runs = [(c[c.index("--seed") + 1], c[c.index("--episodes") + 1]) for c in calls]
+    assert runs == [("2", "1"), ("4", "1")]
+
+
+def test_collect_runs_fill_the_missing_seeds_in_order() -> None:
+    assert results.collect_runs([0, 1, 2], 5, 0) == [(3, 2)]
+    assert results.collect_runs([0, 1, 3], 6, 0) == [(2, 1), (4, 2)]
+    assert results.collect_runs([], 3, 10) == [(10, 3)]
+    assert results.collect_runs([0, 1], 4, 10) == [(10, 2)]  # other seeds count, block none
+    assert results.collect_runs([0, 1, 2], 2, 0) == []
+
+
+def test_the_data_summary_counts_complete_episodes_only(tmp_path: Path) -> None:
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    _episode(rec, 0, seconds=2.0)
+    _episode(rec, 1, success=False, seconds=3.0)
+    _episode(rec, 2, complete=False, seconds=1.0)  # stopped by the sim's shutdown
+    assert results.data_summary(rec) == {"episodes": 2, "successes": 1, "sim_seconds": 5.0,
+                                         "partial": 1}  # fmt: skip
+    (rec / "killed.mcap").write_bytes(b"")  # unreadable: not an episode either
+    assert results.data_summary(rec)["partial"] == 2
 
 
 def test_a_failed_stage_stops_the_run_with_its_command(tmp_path: Path) -> None:
@@ -97,7 +159,7 @@ def test_parallel_training_jobs_log_to_files_and_evals_take_overrides(
     out = tmp_path / "res"
     rec = out / "recordings"
     rec.mkdir(parents=True)
-    (rec / "ep0.mcap").write_bytes(b"")
+    _episode(rec, 0)
     calls: list[list[str]] = []
     logs: list[Path] = []
     monkeypatch.setattr(results, "_run", _fake_run(calls, logs))
@@ -128,7 +190,7 @@ def test_a_failed_training_stops_the_presets_not_yet_started(
 ) -> None:
     rec = tmp_path / "res" / "recordings"
     rec.mkdir(parents=True)
-    (rec / "ep0.mcap").write_bytes(b"")
+    _episode(rec, 0)
     started: list[str] = []
 
     def run(state: Any, stage: str, cmd: list[str], **kw: Any) -> None:

@@ -31,7 +31,7 @@ def make_sim(**over: object) -> tuple[SimService, MemBus]:
     )  # type: ignore[arg-type]
     sim = SimService(cfg, bus)
     sim.setup()
-    sim._start_episode(cfg.seed)
+    sim._start_episode(sim.seed)
     return sim, bus
 
 
@@ -134,6 +134,25 @@ def test_with_episodes_set_the_sim_holds_after_the_last_one() -> None:
         sim.teardown()
     got = [(int(e.event), int(e.seed), text(e.reason)) for e in iter(events.try_recv, None)]
     assert got == [(0, 0, ""), (1, 0, "timeout"), (0, 1, ""), (1, 1, "timeout")]
+
+
+def test_with_seeds_the_sim_runs_them_in_turn_and_holds_after_the_last() -> None:
+    """`htd eval` sets `seeds` and `episodes` = len(seeds): each seed starts as the previous
+    episode ends (no request, so no episode is begun only to be ended by one), a request
+    takes no seed from the list, and no episode follows the last seed."""
+    sim, bus = make_sim(seeds=(7, 3), episodes=2, episode_s=0.05, end_on=())
+    assert (sim.episode, sim.seed) == (0, 7)  # the first of `seeds`, not `seed`
+    events = bus.subscriber(m.EPISODE, mode="fifo")
+    bus.publisher(m.SIM_RESET).put(m.ResetRequest(task="", seed=9), sim_ns=0)
+    for _ in range(100):
+        sim.sim_step()
+        if sim.done:
+            break
+    sim.teardown()
+    got = [(int(e.event), int(e.seed), text(e.reason)) for e in iter(events.try_recv, None)]
+    assert got == [(1, 7, "request"), (0, 9, ""), (1, 9, "timeout"), (0, 3, ""),
+                   (1, 3, "timeout")]  # fmt: skip
+    assert sim.done and "done=2/2" in sim.detail()
 
 
 def test_sim_and_a_controller_in_lockstep_as_processes(procs, rendezvous) -> None:

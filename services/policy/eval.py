@@ -5,11 +5,11 @@ the sim's episode events and the policy's status. Seeds:
 
 - Evaluation seeds start at `EVAL_SEED0` = 1_000_000; collection uses small seeds (0, 1, ...
   by default), so the two never overlap. Seeds below EVAL_SEED0 are refused.
-- The first episode runs with the sim's configured seed. When the next seed is the
-  previous one + 1, the sim's own rule (after an episode ends it starts seed + 1) starts
-  it: no request, no race, the whole run is deterministic. Otherwise a `sim/reset`
-  ResetRequest(task, seed) is sent; the episode the sim had already started ends with
-  reason "request" and is not counted.
+- The sim is given the seeds (`sim.seeds`) and their number (`sim.episodes`): it starts
+  each one as the previous episode ends and holds after the last. No request, no race, the
+  whole run is deterministic, and with `--record` the files are exactly the evaluated
+  episodes, all complete (no episode is started only to be ended by a request or cut
+  short by the stop).
 - `--compare A B ...` runs the same seeds for each checkpoint, each in a fresh profile.
 """
 
@@ -33,7 +33,7 @@ from common.wire import text
 from htd.collect import _with_overrides
 
 EVAL_SEED0 = 1_000_000
-NOT_COUNTED = ("request", "shutdown")  # episodes ended by a reset request or by stopping
+NOT_COUNTED = ("request", "shutdown")  # ended by someone's reset request, or by stopping
 
 
 def eval_seeds(episodes: int, seeds: list[int] | None = None) -> list[int]:
@@ -53,7 +53,7 @@ def eval_seeds(episodes: int, seeds: list[int] | None = None) -> list[int]:
 def build_eval_profile(
     task: str,
     checkpoint: str,
-    first_seed: int,
+    seeds: list[int],
     profile: str = "eval",
     overrides: list[str] | None = None,
     record: str | None = None,
@@ -70,7 +70,7 @@ def build_eval_profile(
         base = replace(base, service=(*services, rec))
     names = {s.name for s in base.service}
     defaults: dict[str, dict[str, Any]] = {
-        "sim": {"task": task, "seed": first_seed},
+        "sim": {"task": task, "seed": seeds[0], "seeds": list(seeds), "episodes": len(seeds)},
         "policy": {"checkpoint": str(Path(checkpoint).resolve())},
     }
     over = {k: v for k, v in defaults.items() if k in names}
@@ -109,7 +109,6 @@ class _Watch:
     def __init__(self, bus: Any) -> None:
         self.events = bus.subscriber(m.EPISODE, mode="fifo")
         self.status = bus.subscriber(m.POLICY_STATUS, mode="latest")
-        self.reset = bus.publisher(m.SIM_RESET)
 
     def refused(self) -> str | None:
         """The policy's reason when it runs nothing because its checkpoint was refused."""
@@ -120,9 +119,10 @@ class _Watch:
 
 
 def run_episodes(
-    prof: Profile, task: str, seeds: list[int], timeout_s: float | None, stop: threading.Event
+    prof: Profile, seeds: list[int], timeout_s: float | None, stop: threading.Event
 ) -> tuple[list[dict[str, Any]], str]:
-    """Run the profile until every seed has finished; returns (results, error)."""
+    """Run the profile (whose sim runs `seeds` in turn) until every seed has finished;
+    returns (results, error)."""
     sup = Supervisor(prof)
     results: list[dict[str, Any]] = []
     started: dict[int, int] = {}  # episode -> sim_ns of its start event
@@ -154,8 +154,6 @@ def run_episodes(
             results.append(_result(ev, started.get(int(ev.episode))))
             _progress(results[-1], len(results), len(seeds))
             i += 1
-            if i < len(seeds) and seeds[i] != seeds[i - 1] + 1:
-                w.reset.put(m.ResetRequest(task=task.encode(), seed=seeds[i]), 0)
         sup.stop()
         thread.join(timeout=60)
     return results, error
@@ -216,9 +214,9 @@ def eval_main(
         signal.signal(sig, lambda *_: stop.set())
     summaries, errors = [], []
     for ckpt in ckpts:
-        prof = build_eval_profile(task, ckpt, run_seeds[0], profile, overrides, record)
+        prof = build_eval_profile(task, ckpt, run_seeds, profile, overrides, record)
         print(f"evaluating {ckpt} on {task}, seeds {run_seeds}", file=sys.stderr)
-        results, error = run_episodes(prof, task, run_seeds, timeout_s, stop)
+        results, error = run_episodes(prof, run_seeds, timeout_s, stop)
         s = summarize(task, ckpt, results)
         if error:
             s["error"] = error

@@ -10,7 +10,8 @@ named in `htd ps`.
 
 A `sim/reset` request names its task as the config does (a name in TASKS, or "none" for
 the empty floor), or "" to keep the loaded one. With `episodes` = N the sim holds (steps no
-more) once N episodes have ended, so that `htd collect` leaves no episode cut short.
+more) once N episodes have ended, so that `htd collect` leaves no episode cut short; with
+`seeds` it runs those seeds in turn (in place of seed, seed + 1, ...), as `htd eval` does.
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ class SimConfig(ServiceConfig):
     episode_s: float = 60.0
     end_on: tuple[Literal["success", "fall"], ...] = ("success", "fall")
     episodes: int = 0  # after this many episodes end (not by request), hold; 0: no limit
+    seeds: tuple[int, ...] = ()  # the episodes' seeds in turn, in place of seed, seed + 1, ...
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -108,7 +110,7 @@ class SimService(Service[SimConfig]):
         self.step_index = 0
         self.episode = -1
         self.finished = 0  # episodes ended by the episode rules (not by a request)
-        self.seed = cfg.seed
+        self.seed = cfg.seeds[0] if cfg.seeds else cfg.seed
         self.missing: dict[str, int] = {}
         self.rtf = 0.0
 
@@ -148,7 +150,7 @@ class SimService(Service[SimConfig]):
                     self.cfg.start_timeout_s,
                     sorted(missing),
                 )
-        self._start_episode(self.cfg.seed)
+        self._start_episode(self.seed)
         clock = RateClock(self.cfg.physics_hz) if self.driver is None else None
         t_wall, s_wall = time.perf_counter(), 0
         while not self.stopping and (max_ticks is None or self.ticks < max_ticks):
@@ -238,7 +240,13 @@ class SimService(Service[SimConfig]):
         if self.done:
             log.info("all %d episodes done; holding until stopped", self.cfg.episodes)
             return
-        self._start_episode(self.seed + 1)
+        self._start_episode(self._next_seed())
+
+    def _next_seed(self) -> int:
+        """The seed after an episode ended by the rules: the next of `seeds`, else seed + 1
+        (a requested episode takes no seed from `seeds`)."""
+        seeds = self.cfg.seeds
+        return seeds[self.finished] if self.finished < len(seeds) else self.seed + 1
 
     def _fallen(self) -> bool:
         return bool(self.physics.state().fallen)
