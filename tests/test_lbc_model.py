@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import NamedTuple
 
 import numpy as np
@@ -12,8 +13,8 @@ from services.lbc.backend import Proprio
 from services.lbc.bench import ArmMotion
 from services.lbc.commands import NEUTRAL, Command
 from services.lbc.kinematics import LBCModel, build_lbc_model
-from services.lbc.metrics import step_errors
-from services.lbc.model_based import ModelBasedLBC
+from services.lbc.metrics import quat_to_mat, rot_z, step_errors
+from services.lbc.model_based import ModelBackendConfig, ModelBasedLBC
 from services.sim.model import ModelConfig
 from services.sim.physics import Physics, PhysicsConfig
 
@@ -146,6 +147,8 @@ def test_command_filter_config_and_nan_target() -> None:
         ModelBackendConfig(yaw_rate=0.0)
     with pytest.raises(ValueError, match="angle_acc: -1.0; must be >= 0"):
         ModelBackendConfig(angle_acc=-1.0)
+    with pytest.raises(ValueError, match="reanchor_s"):
+        ModelBackendConfig(reanchor_s=-1.0)
     x, v = filter_command(np.array([0.5]), np.zeros(1), np.array([np.nan]), np.array([1.0]),
                           np.array([0.0]), 0.02)  # fmt: skip
     assert x[0] == 0.5 and v[0] == 0.0  # held, and a finite target is followed again
@@ -163,3 +166,40 @@ def test_exerciser_and_empty_floor_configs() -> None:
         SimConfig(task="kitchen")
     with pytest.raises(ConfigError, match="arm_fraction: 2.0; must be in"):
         ExerciseConfig(arm_fraction=2.0)
+
+
+def _turned(p: Proprio, yaw: float, lift: float = 0.0) -> Proprio:
+    """`p` with the whole robot turned by `yaw` about the vertical through the origin and
+    raised by `lift` (as if both feet had slipped round, or left the floor)."""
+
+    def turn(q: np.ndarray) -> np.ndarray:
+        w, x, y, z = q
+        c, s = np.cos(yaw / 2), np.sin(yaw / 2)
+        return np.array([c * w - s * z, c * x - s * y, c * y + s * x, c * z + s * w])
+
+    r = rot_z(yaw)
+    assert np.allclose(quat_to_mat(turn(p.base_quat)), r @ quat_to_mat(p.base_quat))
+    pos = r @ p.base_pos + np.array([0.0, 0.0, lift])
+    return p._replace(base_pos=pos, base_quat=turn(p.base_quat), torso_quat=turn(p.torso_quat))
+
+
+@pytest.mark.parametrize("reanchor_s, lift, follows", [(0.5, 0.0, True), (0.0, 0.0, False),
+                                                      (0.5, 0.03, False)])  # fmt: skip
+def test_anchors_follow_flat_feet_that_slipped(
+    sim: Physics, lm: LBCModel, reanchor_s: float, lift: float, follows: bool
+) -> None:
+    """With `reanchor_s` the foot anchors (and the stance heading) move to where the feet
+    are measured, if they lie flat on the floor; without it, or with the feet in the air,
+    they stay where they were at reset."""
+    sim.reset(0)
+    lbc = ModelBasedLBC(replace(ModelBackendConfig(), reanchor_s=reanchor_s), lm=lm)
+    p = Proprio.from_sim(sim.state())
+    lbc.reset(p)
+    yaw0, left0 = lbc.yaw0, lbc.anchors[0][0].copy()
+    moved = _turned(p, 0.1, lift)
+    for _ in range(100):  # 2 s, four time constants
+        lbc.act(NEUTRAL, moved)
+    expect = yaw0 + 0.1 if follows else yaw0
+    assert lbc.yaw0 == pytest.approx(expect, abs=0.01)
+    left = rot_z(0.1) @ left0 if follows else left0
+    assert np.allclose(lbc.anchors[0][0][:2], left[:2], atol=0.005)

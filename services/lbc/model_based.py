@@ -16,6 +16,10 @@ Each 50 Hz tick:
    tracks targets with a PD of stiffness kp (DESIGN §4b). Target = q_ref + tau / kp.
 4. A slow integrator on the measured torso roll/pitch/yaw and height removes the remaining
    steady-state error (PD sag the model does not predict).
+5. The foot anchors (the IK's foot targets, the support polygon, the COM target and the
+   stance heading) follow the measured feet with time constant `reanchor_s` while a foot
+   lies flat on the floor, so that a foot that slipped is not dragged back and the COM is
+   kept over where the feet are, not where they were at reset.
 
 The torso command is tracked in the pelvis heading frame (the metric's frame, metrics.py),
 after a command filter (rate limits; optional acceleration limits).
@@ -75,6 +79,11 @@ class ModelBackendConfig:
     i_height_max: float = 0.05  # [m]
     feedforward: bool = True
     pelvis_frame: bool = True  # torso command relative to the pelvis heading (else the feet's)
+    # foot anchors follow the measured feet (a flat foot on the floor) with this time
+    # constant [s], so that a foot that slipped is not pulled back; 0: anchored at reset
+    reanchor_s: float = 2.0
+    reanchor_tilt: float = 0.05  # a foot tilted more than this [rad] is not followed
+    reanchor_z: float = 0.01  # nor one whose sole is higher than this [m]
     # command governor: between heights govern_h [m], |roll| <= govern_roll and
     # pitch >= govern_pitch [rad] grow linearly from the first value to the second
     govern_h: tuple[float, float] = (0.35, 0.6)
@@ -91,6 +100,9 @@ class ModelBackendConfig:
             if not getattr(self, key) >= 0:
                 raise ValueError(f"ModelBackendConfig.{key}: {getattr(self, key)}; must be >= 0 "
                                  "(0: no acceleration limit)")  # fmt: skip
+        if not self.reanchor_s >= 0:
+            raise ValueError(f"ModelBackendConfig.reanchor_s: {self.reanchor_s}; must be >= 0 "
+                             "(0: the feet stay anchored where they were at reset)")  # fmt: skip
 
 
 def filter_command(x: np.ndarray, v: np.ndarray, target: np.ndarray, v_max: np.ndarray,
@@ -218,15 +230,8 @@ class ModelBasedLBC:
         self.anchors = []
         for side in (0, 1):
             pos, rot = foot_pose(lm, self.dm, side)
-            flat = rot_z(heading(rot))
-            pos = pos.copy()
-            pos[2] = 0.0  # flat floor at z = 0
-            body_pos = pos - flat @ lm.feet[side].sole
-            self.anchors.append((pos, flat))
-            self.feet_tasks[side].set_target(
-                mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(flat), body_pos)
-            )
-        self.yaw0 = float(np.arctan2(*(self._heading_vec()[::-1])))
+            self.anchors.append((np.array([pos[0], pos[1], 0.0]), rot_z(heading(rot))))
+        self._set_anchors()
         rpy = torso_rpy(p.base_quat, p.torso_quat)
         self.cmd_f = np.array([self.dm.xpos[lm.torso, 2], *rpy])  # height, roll, pitch, yaw
         self.cmd_v = np.zeros(4)
@@ -241,6 +246,8 @@ class ModelBasedLBC:
         if cmd.moving:
             self.velocity_ignored += 1
         self._measure(p)
+        if self.cfg.reanchor_s > 0:
+            self._follow_feet()
         self._track_command(cmd, p)
         self._solve_ik(p)
         tau = self._feedforward() if self.cfg.feedforward else np.zeros(robot.N_LOWER)
@@ -268,6 +275,31 @@ class ModelBasedLBC:
         mujoco.mj_comPos(m, d)
         mujoco.mj_comVel(m, d)
         mujoco.mj_subtreeVel(m, d)
+
+    def _set_anchors(self) -> None:
+        """Foot task targets and the stance heading `yaw0` from `anchors` (flat floor z = 0)."""
+        for side, (pos, flat) in enumerate(self.anchors):
+            body_pos = pos - flat @ self.lm.feet[side].sole
+            self.feet_tasks[side].set_target(
+                mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(flat), body_pos)
+            )
+        self.yaw0 = float(np.arctan2(*(self._heading_vec()[::-1])))
+
+    def _follow_feet(self) -> None:
+        """Move each anchor a step towards its measured foot, when that foot lies flat on the
+        floor (tilt below `reanchor_tilt`, sole below `reanchor_z`): a foot that slipped stays
+        where it slipped to instead of being dragged back."""
+        c = self.cfg
+        a = min(1.0, c.dt / c.reanchor_s)
+        for side in (0, 1):
+            pos, rot = foot_pose(self.lm, self.dm, side)
+            if pos[2] > c.reanchor_z or rot[2, 2] < np.cos(c.reanchor_tilt):
+                continue
+            a_pos, a_rot = self.anchors[side]
+            d_yaw = (heading(rot) - heading(a_rot) + np.pi) % (2 * np.pi) - np.pi
+            new = a_pos + a * np.array([pos[0] - a_pos[0], pos[1] - a_pos[1], 0.0])
+            self.anchors[side] = (new, rot_z(heading(a_rot) + a * d_yaw))
+        self._set_anchors()
 
     def _heading_vec(self) -> np.ndarray:
         r = self.anchors[0][1] + self.anchors[1][1]
