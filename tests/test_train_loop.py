@@ -154,3 +154,19 @@ def test_episode_filter_reads_the_recorder_metadata(tmp_path: Path) -> None:
     assert [wanted(e, "complete") for e in (good, failed, broken)] == [True, True, False]
     assert [wanted(e, "success") for e in (good, failed, broken)] == [True, False, False]
     assert wanted(broken, "all")
+
+
+def test_episode_filter_without_metadata_reads_the_events(tmp_path: Path) -> None:
+    """A file whose recorder never wrote its metadata (killed): the events decide."""
+
+    def ep(**info: object) -> Episode:
+        return Episode("f", "0" * 64, tmp_path, {"metadata": {}, **info})
+
+    cut = ep(task="insert_t", seed=3, episode=0)  # a start event, no stop
+    shutdown = ep(task="insert_t", seed=3, episode=0, success=False, reason="shutdown")
+    ended = ep(task="insert_t", seed=3, episode=0, success=True, reason="success")
+    plain = ep()  # no episode events at all: not an episode recording
+    cases = (cut, shutdown, ended, plain)
+    assert [wanted(e, "complete") for e in cases] == [False, False, True, True]
+    assert [wanted(e, "success") for e in cases] == [False, False, True, False]
+    assert all(wanted(e, "all") for e in cases)

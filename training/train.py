@@ -69,9 +69,17 @@ def make_optimizer(model: HTD, cfg: TrainConfig) -> torch.optim.AdamW:
 
 
 def wanted(ep: Episode, which: str) -> bool:
-    """Whether an episode passes the `episodes` filter (recorder metadata, else its events)."""
-    meta = ep.meta.get("metadata", {}).get("episode", {})
-    complete = meta.get("complete", "true") == "true"
+    """Whether an episode passes the `episodes` filter: the recorder's metadata, else (a
+    recorder killed before it closed the file) the file's episode events, where a start
+    without a stop, or the sim's "shutdown" stop, is an episode cut short. A file with
+    neither (not an episode recording) counts as complete."""
+    meta = ep.meta.get("metadata", {}).get("episode")
+    if meta is not None:
+        complete = meta.get("complete", "true") == "true"
+    else:
+        started = "seed" in ep.meta  # the start event's fields (episodes._window)
+        complete = not started or ep.meta.get("reason", "") not in ("", "shutdown")
+        meta = {}
     success = meta.get("success", str(ep.meta.get("success", False)).lower()) == "true"
     return which == "all" or (complete and (which == "complete" or success))
 
