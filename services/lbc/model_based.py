@@ -64,12 +64,13 @@ class ModelBackendConfig:
     max_joint_vel: float = 3.0  # IK joint speed limit [rad/s]
     height_rate: float = 0.4  # command rate limits [m/s], [rad/s]
     angle_rate: float = 1.5  # roll, pitch
-    yaw_rate: float = 1.5
-    # acceleration limits of the command filter [m/s^2], [rad/s^2]; 0: rate limit only
-    # (faster filters cut the transient error but raise the fall rate: docs/lbc.md)
+    yaw_rate: float = 3.0
+    # acceleration limits of the command filter [m/s^2], [rad/s^2]; 0: rate limit only.
+    # Yaw: a 3 rad/s trapezoid (E_yaw -20 %; with the anchors following the feet it costs
+    # no falls, without them it did: docs/lbc.md)
     height_acc: float = 0.0
     angle_acc: float = 0.0
-    yaw_acc: float = 0.0
+    yaw_acc: float = 15.0
     dcm_gain: float = 1.5  # k in p = c_ref + (1 + k)(xi - c_ref)
     cop_margin: float = 0.015  # support polygon shrink [m]
     com_offset_x: float = 0.0  # COM target ahead of the sole midpoint [m]
