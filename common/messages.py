@@ -37,7 +37,7 @@ class EpisodeEvent(Message):
     episode = Field("<i8")
     success = Field("<u1")
     score = Field("<f8")
-    reason = Field("S64", (), "why it stopped: done, timeout, fallen, nan, request")
+    reason = Field("S64", (), "why it stopped: done, timeout, fallen, nan, request, shutdown")
 
 
 class TaskState(Message):
@@ -50,6 +50,10 @@ class TaskState(Message):
 
 
 class ResetRequest(Message):
+    """`sim/reset`: start a new episode now. `task`: a name in services.sim.tasks.TASKS,
+    "none" for the empty floor, or "" to keep the loaded scene; `seed`: the episode's seed.
+    The episode it ends stops with reason "request" (docs/sim.md)."""
+
     task = Field("S32")
     seed = Field("<i8")
 

@@ -257,3 +257,21 @@ def test_auto_runtime_falls_back_to_torch_without_onnxruntime(
     assert RLBackend(d).runtime == "torch"
     with pytest.raises(CheckpointError, match="onnxruntime cannot be imported"):
         RLBackend(d, runtime="onnx")
+
+
+def test_a_failed_export_keeps_the_old_onnx_and_leaves_no_temporary(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from training.lbc import train
+
+    d, _ = _with_onnx(tmp_path)
+    before = (d / "policy.onnx").read_bytes()
+
+    def broken(model: object, args: object, f: str, **kw: object) -> None:
+        Path(f).write_bytes(b"half a graph")
+        raise RuntimeError("exporter crashed")
+
+    monkeypatch.setattr(train.torch.onnx, "export", broken)
+    assert not train.export_onnx(make_policy([32, 32]), d / "policy.onnx")
+    assert (d / "policy.onnx").read_bytes() == before
+    assert not (d / "policy.onnx.tmp").exists()

@@ -286,6 +286,7 @@ def export_onnx(policy: torch.nn.Module, path: Path) -> bool:
         os.replace(tmp, path)
     except Exception as e:  # noqa: BLE001 (export is optional; the safetensors is the product)
         log.warning("ONNX export failed: %s", e)
+        path.with_name(path.name + ".tmp").unlink(missing_ok=True)
         return False
     return True
 
