@@ -21,7 +21,7 @@ from typing import Any
 
 from common.bus import ZenohBus
 from common.config import ConfigError, parse_overrides
-from common.messages import EPISODE
+from common.messages import EPISODE, EpisodeEvent
 from common.supervisor import Profile, Supervisor, check_service_configs, load_profile
 from common.wire import text
 
@@ -77,6 +77,13 @@ def build_profile(
     return p
 
 
+def collected(ev: EpisodeEvent) -> bool:
+    """Whether an episode event ends a collected episode: a stop by the sim's own rules.
+    Not the "shutdown" stop, nor one by an outside `sim/reset` request ("request"): the
+    sim's `episodes` limit does not count those either, so neither does collect."""
+    return int(ev.event) == 1 and text(ev.reason) not in ("shutdown", "request")
+
+
 def cut_short(started: dict[int, int], results: list[dict[str, Any]]) -> dict[int, int]:
     """The episodes (-> seed) that started but did not finish during the run."""
     finished = {r["episode"] for r in results}
@@ -123,7 +130,7 @@ def collect_main(
             ev = events.recv(timeout=0.2)
             if ev is not None and int(ev.event) == 0:
                 started[int(ev.episode)] = int(ev.seed)
-            if ev is None or int(ev.event) != 1 or text(ev.reason) == "shutdown":
+            if ev is None or not collected(ev):
                 continue
             r = {
                 "episode": int(ev.episode),

@@ -274,7 +274,8 @@ def data_summary(rec: Path) -> dict[str, Any]:
     """Count, successes and total sim duration of the complete episodes (from the recorder's
     metadata); `partial`: the other files (cut short, e.g. by the sim's shutdown)."""
     done = complete_episodes(rec)
-    seconds = sum(int(e["stop_sim_ns"]) - int(e["start_sim_ns"]) for e in done) / 1e9
+    # files that carry no sim stamps (e.g. training.synthetic's) add no time
+    seconds = sum(int(e.get("stop_sim_ns", 0)) - int(e.get("start_sim_ns", 0)) for e in done) / 1e9
     return {"episodes": len(done), "successes": sum(e.get("success") == "true" for e in done),
             "sim_seconds": round(seconds, 1),
             "partial": len(episode_files(rec)) - len(done)}  # fmt: skip

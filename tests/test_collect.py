@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 
 from common.config import ConfigError
-from htd.collect import build_profile, check_task, collect_main, cut_short
+from common.messages import EpisodeEvent
+from htd.collect import build_profile, check_task, collect_main, collected, cut_short
 from tests.conftest import htd_cmd
 
 
@@ -43,3 +44,16 @@ def test_episodes_started_and_not_finished_are_cut_short() -> None:
     results = [{"episode": 0, "seed": 10}, {"episode": 1, "seed": 11}]
     assert cut_short(started, results) == {2: 12}
     assert cut_short(started, [*results, {"episode": 2, "seed": 12}]) == {}
+
+
+def test_only_stops_by_the_sims_rules_are_collected_episodes() -> None:
+    """Like the sim's `episodes` limit: a start, the shutdown stop and the stop of an
+    outside reset request are not collected episodes."""
+
+    def ev(event: int, reason: str = "") -> EpisodeEvent:
+        return EpisodeEvent(event=event, reason=reason.encode(), seed=3, episode=1)
+
+    assert [collected(ev(1, r)) for r in ("done", "timeout", "fallen", "nan")] == [True] * 4
+    assert not collected(ev(0))
+    assert not collected(ev(1, "shutdown"))
+    assert not collected(ev(1, "request"))

@@ -149,6 +149,8 @@ def test_command_filter_config_and_nan_target() -> None:
         ModelBackendConfig(angle_acc=-1.0)
     with pytest.raises(ValueError, match="reanchor_s"):
         ModelBackendConfig(reanchor_s=-1.0)
+    with pytest.raises(ValueError, match="reanchor_tilt, reanchor_z"):
+        ModelBackendConfig(reanchor_z=0.0)
     x, v = filter_command(np.array([0.5]), np.zeros(1), np.array([np.nan]), np.array([1.0]),
                           np.array([0.0]), 0.02)  # fmt: skip
     assert x[0] == 0.5 and v[0] == 0.0  # held, and a finite target is followed again

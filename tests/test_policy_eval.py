@@ -15,6 +15,7 @@ from services.policy.eval import (
     build_eval_profile,
     eval_main,
     eval_seeds,
+    interrupted,
     summarize,
     table,
 )
@@ -93,3 +94,18 @@ def test_eval_end_to_end_with_compare_and_recording(
     meta = [read_metadata(f)["episode"] for f in files]
     assert sorted(int(e["seed"]) for e in meta) == sorted(seeds * 2), meta
     assert all(e["complete"] == "true" and e["operator"] == "policy" for e in meta), meta
+
+
+def test_an_outside_reset_request_ends_the_evaluation_with_a_reason() -> None:
+    """The sim runs the seed list in turn and a request does not advance it, so after an
+    outside request's stop the run's seeds never come: eval stops and says why (it used to
+    wait for ever)."""
+    from common.messages import EpisodeEvent
+
+    def ev(event: int, reason: str) -> EpisodeEvent:
+        return EpisodeEvent(event=event, reason=reason.encode(), seed=1_000_007, episode=2)
+
+    why = interrupted(ev(1, "request"))
+    assert "episode 2 (seed 1000007)" in why and "sim/reset request" in why
+    assert interrupted(ev(1, "done")) == interrupted(ev(1, "shutdown")) == ""
+    assert interrupted(ev(0, "")) == ""

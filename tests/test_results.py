@@ -144,6 +144,10 @@ def test_the_data_summary_counts_complete_episodes_only(tmp_path: Path) -> None:
                                          "partial": 1}  # fmt: skip
     (rec / "killed.mcap").write_bytes(b"")  # unreadable: not an episode either
     assert results.data_summary(rec)["partial"] == 2
+    with EpisodeWriter(rec / "synthetic.mcap") as w:  # complete, but no sim stamps
+        w.metadata("episode", {"complete": "true", "success": "true"})
+    assert results.data_summary(rec) == {"episodes": 3, "successes": 2, "sim_seconds": 5.0,
+                                         "partial": 2}  # fmt: skip
 
 
 def test_a_failed_stage_stops_the_run_with_its_command(tmp_path: Path) -> None:

@@ -136,6 +136,24 @@ def test_with_episodes_set_the_sim_holds_after_the_last_one() -> None:
     assert got == [(0, 0, ""), (1, 0, "timeout"), (0, 1, ""), (1, 1, "timeout")]
 
 
+def test_a_bounded_loop_returns_once_the_sim_holds() -> None:
+    """`loop(max_ticks)` (tests, bounded runs) returns when the sim is done instead of
+    holding for ever short of `max_ticks`."""
+    cfg = SimConfig(clock="lockstep", cameras=(), episodes=1, episode_s=0.05, end_on=(),
+                    bus=BusConfig(rendezvous=""))  # fmt: skip
+    sim = SimService(cfg, MemBus())
+    sim.setup()
+    loop = threading.Thread(target=sim.loop, args=(10**6,))
+    loop.start()
+    loop.join(timeout=60)
+    try:
+        assert not loop.is_alive() and sim.done
+    finally:
+        sim.stop()
+        loop.join(timeout=10)
+        sim.teardown()
+
+
 def test_with_seeds_the_sim_runs_them_in_turn_and_holds_after_the_last() -> None:
     """`htd eval` sets `seeds` and `episodes` = len(seeds): each seed starts as the previous
     episode ends (no request, so no episode is begun only to be ended by one), a request

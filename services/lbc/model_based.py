@@ -101,6 +101,9 @@ class ModelBackendConfig:
             if not getattr(self, key) >= 0:
                 raise ValueError(f"ModelBackendConfig.{key}: {getattr(self, key)}; must be >= 0 "
                                  "(0: no acceleration limit)")  # fmt: skip
+        if not (self.reanchor_tilt > 0 and self.reanchor_z > 0):
+            raise ValueError(f"ModelBackendConfig.reanchor_tilt, reanchor_z: {self.reanchor_tilt}, "
+                             f"{self.reanchor_z}; must be > 0")  # fmt: skip
         if not self.reanchor_s >= 0:
             raise ValueError(f"ModelBackendConfig.reanchor_s: {self.reanchor_s}; must be >= 0 "
                              "(0: the feet stay anchored where they were at reset)")  # fmt: skip

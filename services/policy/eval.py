@@ -144,6 +144,9 @@ def run_episodes(
                 error = f"policy refused the checkpoint: {reason}"
                 break
             ev = w.events.recv(timeout=0.2)
+            if ev is not None and (why := interrupted(ev)):
+                error = why
+                break
             if ev is None or int(ev.seed) != seeds[i]:
                 continue
             if int(ev.event) == 0:
@@ -157,6 +160,16 @@ def run_episodes(
         sup.stop()
         thread.join(timeout=60)
     return results, error
+
+
+def interrupted(ev: m.EpisodeEvent) -> str:
+    """Why the run cannot go on after `ev` ("" if it can): an outside `sim/reset` request
+    ended an episode, so the sim's seed list (`sim.seeds`, which requests do not advance)
+    no longer lines up with this run's seeds and waiting would never end."""
+    if int(ev.event) == 1 and text(ev.reason) == "request":
+        return (f"episode {int(ev.episode)} (seed {int(ev.seed)}) was ended by an outside "
+                "sim/reset request; evaluation needs the sim to itself")  # fmt: skip
+    return ""
 
 
 def _result(ev: m.EpisodeEvent, start_ns: int | None = None) -> dict[str, Any]:

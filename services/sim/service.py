@@ -155,6 +155,8 @@ class SimService(Service[SimConfig]):
         t_wall, s_wall = time.perf_counter(), 0
         while not self.stopping and (max_ticks is None or self.ticks < max_ticks):
             if self.done:  # no new episode: hold (not exit, or the supervisor restarts it)
+                if max_ticks is not None:
+                    break  # a bounded run (tests) would never reach max_ticks
                 time.sleep(0.05)
                 self.maybe_publish_status()
                 continue
