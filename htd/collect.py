@@ -77,11 +77,15 @@ def build_profile(
     return p
 
 
+#: stop reasons that end no counted episode (collect's and eval's): someone's `sim/reset`
+#: request and the stop of the run; the sim's `episodes` limit does not count them either
+NOT_COUNTED = ("request", "shutdown")
+
+
 def collected(ev: EpisodeEvent) -> bool:
-    """Whether an episode event ends a collected episode: a stop by the sim's own rules.
-    Not the "shutdown" stop, nor one by an outside `sim/reset` request ("request"): the
-    sim's `episodes` limit does not count those either, so neither does collect."""
-    return int(ev.event) == 1 and text(ev.reason) not in ("shutdown", "request")
+    """Whether an episode event ends a collected episode: a stop by the sim's own rules
+    (not one of `NOT_COUNTED`)."""
+    return int(ev.event) == 1 and text(ev.reason) not in NOT_COUNTED
 
 
 def cut_short(started: dict[int, int], results: list[dict[str, Any]]) -> dict[int, int]:

@@ -30,10 +30,9 @@ from common.bus import BusConfig, ZenohBus
 from common.config import ConfigError, from_dict, merge, parse_overrides, to_dict
 from common.supervisor import Profile, ServiceSpec, Supervisor, check_service_configs, load_profile
 from common.wire import text
-from htd.collect import _with_overrides
+from htd.collect import NOT_COUNTED, _with_overrides
 
 EVAL_SEED0 = 1_000_000
-NOT_COUNTED = ("request", "shutdown")  # ended by someone's reset request, or by stopping
 
 
 def eval_seeds(episodes: int, seeds: list[int] | None = None) -> list[int]:

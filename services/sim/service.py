@@ -38,6 +38,9 @@ from .tasks import TASKS
 log = logging.getLogger("htd.sim")
 
 CAMERA_TOPICS = {t.suffix.split("/")[1]: t for t in m.CAMERAS}
+#: the scenes `task` (config and reset requests) may name: the tasks, and "none", the
+#: robot alone on the floor
+SCENES = (*sorted(TASKS), "none")
 TARGETS = (("lower", m.TARGET_LOWER), ("upper", m.TARGET_UPPER), ("hand", m.TARGET_HAND))
 
 
@@ -64,9 +67,8 @@ class SimConfig(ServiceConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.task not in TASKS and self.task != "none":
-            valid = ", ".join([*sorted(TASKS), "none"])
-            raise ConfigError(f"task: {self.task!r}; valid: {valid}")
+        if self.task not in SCENES:
+            raise ConfigError(f"task: {self.task!r}; valid: {', '.join(SCENES)}")
         bad = [c for c in self.cameras if c not in CAMERAS]
         if bad:
             raise ConfigError(f"cameras: {bad} unknown; valid: {', '.join(CAMERAS)}")
@@ -256,11 +258,11 @@ class SimService(Service[SimConfig]):
     def _start_episode(self, seed: int, task: str | None = None) -> None:
         self.seed = seed
         self.episode += 1
-        if task and task not in TASKS and task != "none":
+        if task and task not in SCENES:
             log.warning(
                 "reset request for unknown task %r ignored; valid: %s",
                 task,
-                ", ".join([*sorted(TASKS), "none"]),
+                ", ".join(SCENES),
             )
             task = None
         self.physics.reset(seed, task)
