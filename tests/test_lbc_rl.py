@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +15,7 @@ from services.lbc.backend import Proprio
 from services.lbc.commands import NEUTRAL
 from services.lbc.rl import (
     DIGEST_KEY,
+    MODEL_KEY,
     OBS_BLOCKS,
     OBS_DIM,
     ONNX_TOL,
@@ -23,6 +25,7 @@ from services.lbc.rl import (
     expected_spec,
     load_student,
     make_policy,
+    model_digest,
     onnx_mismatch,
     onnx_session,
     save_student,
@@ -128,7 +131,7 @@ def test_runtime_bench_times_torch_and_matches_its_outputs() -> None:
     assert ort is not None and ort["max_abs_diff"] < 1e-4  # onnxruntime is a dependency
 
 
-def _with_onnx(tmp_path: Path) -> tuple[Path, torch.nn.Module]:
+def _with_onnx(tmp_path: Path) -> tuple[Path, Any]:  # torch: a module-level importorskip
     from training.lbc.train import export_onnx
 
     pol = make_policy([32, 32])
@@ -243,8 +246,136 @@ def test_onnx_without_the_digest_is_held_to_the_numeric_check(tmp_path: Path) ->
 def test_the_shipped_student_runs_on_onnx_runtime_by_default() -> None:
     be = RLBackend("training/lbc/checkpoints/student")
     assert be.runtime == "onnx"
-    digest = _onnx_meta(Path(be.checkpoint))[DIGEST_KEY]
-    assert digest == weights_digest(be.policy.state_dict())  # exported with it
+    meta = _onnx_meta(Path(be.checkpoint))
+    assert meta[DIGEST_KEY] == weights_digest(be.policy.state_dict())  # exported with it
+    assert meta[MODEL_KEY] == model_digest(be.policy.state_dict(), be.config)  # and its config
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A checkpoint with its policy.onnx, exported once for the tests that copy it."""
+    from training.lbc.train import export_onnx
+
+    pol = make_policy([32, 32])
+    d = save_student(tmp_path_factory.mktemp("exported") / "ck", pol, [32, 32])
+    assert export_onnx(pol, d / "policy.onnx")
+    return d
+
+
+def _copy(exported: Path, tmp_path: Path) -> Path:
+    return Path(shutil.copytree(exported, tmp_path / "ck"))
+
+
+def _edit_config(d: Path, edit: Any) -> None:
+    meta = json.loads((d / "config.json").read_text())
+    edit(meta)
+    (d / "config.json").write_text(json.dumps(meta, indent=2))
+
+
+def test_model_digest_covers_weights_and_config_but_not_extra(exported: Path) -> None:
+    pol, _ = load_student(exported)
+    state = pol.state_dict()
+    config = json.loads((exported / "config.json").read_text())
+    digest = model_digest(state, config)
+    assert len(digest) == 64 and digest != weights_digest(state)
+    assert _onnx_meta(exported)[MODEL_KEY] == digest  # what export_onnx stored
+    reordered = json.loads(json.dumps(dict(reversed(list(config.items())))))
+    reordered["spec"] = dict(reversed(list(reordered["spec"].items())))
+    assert model_digest(state, reordered) == digest  # key order does not matter
+    assert model_digest(state, config | {"extra": {"note": "provenance"}}) == digest
+    assert model_digest(_nudged(state), config) != digest  # one weight, one ulp
+    spec = config["spec"]
+    pose = [spec["default_pose"][0] + 5e-7, *spec["default_pose"][1:]]
+    for changed in (
+        config | {"policy": {"hidden": [32, 32], "activation": "relu"}},
+        config | {"spec": spec | {"obs_scale": {"dq": 0.05}}},
+        config | {"spec": spec | {"action_scale": 0.2500000001}},
+        config | {"spec": spec | {"default_pose": pose}},
+        config | {"format": "htd-lbc/2"},
+    ):
+        assert model_digest(state, changed) != digest
+
+
+def _relu(meta: dict[str, Any]) -> None:
+    meta["policy"]["activation"] = "relu"
+
+
+def _obs_scale(meta: dict[str, Any]) -> None:
+    meta["spec"]["obs_scale"] = {"dq": 0.05, "command": 2.0}
+
+
+def _pose(meta: dict[str, Any]) -> None:  # within check_spec's 1e-6: it loads
+    meta["spec"]["default_pose"][3] += 5e-7
+
+
+def _action_scale(meta: dict[str, Any]) -> None:  # np.isclose to 0.25: it loads
+    meta["spec"]["action_scale"] = 0.2500000001
+
+
+@pytest.mark.parametrize("edit", [_relu, _obs_scale, _pose, _action_scale])
+def test_onnx_exported_with_another_config_is_refused_or_skipped(
+    exported: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture, edit: Any
+) -> None:
+    d = _copy(exported, tmp_path)
+    weights = (d / "model.safetensors").read_bytes()
+    _edit_config(d, edit)  # the same weights, the old policy.onnx left behind
+    policy, _ = load_student(d)  # the changed config is a valid checkpoint
+    if edit is not _relu:  # outside the graph or within tolerances: the numbers agree
+        assert onnx_mismatch(onnx_session(d), policy) < ONNX_TOL
+    why = r"policy.onnx does not match config.json \(exported with another config: "
+    with pytest.raises(CheckpointError, match=rf"runtime 'onnx': {why}htd_model_sha256 "):
+        RLBackend(d, runtime="onnx")
+    with caplog.at_level("WARNING", logger="services.lbc.rl"):
+        assert RLBackend(d).runtime == "torch"  # auto: the checkpoint, in torch
+    assert "exported with another config" in caplog.text
+    assert (d / "model.safetensors").read_bytes() == weights
+
+
+def test_onnx_stays_with_a_reformatted_config_or_new_provenance(
+    exported: Path, tmp_path: Path
+) -> None:
+    d = _copy(exported, tmp_path)
+    meta = json.loads((d / "config.json").read_text())
+    meta = dict(reversed(list(meta.items()))) | {"extra": {"note": "re-labelled"}}
+    (d / "config.json").write_text(json.dumps(meta))  # no indent, other key order
+    assert RLBackend(d, runtime="onnx").runtime == "onnx"
+
+
+def test_onnx_with_only_the_weights_digest_keeps_the_weights_check(
+    exported: Path, tmp_path: Path
+) -> None:
+    import onnx
+
+    d = _copy(exported, tmp_path)
+    model = onnx.load(str(d / "policy.onnx"))  # as exported before MODEL_KEY existed
+    props = {p.key: p.value for p in model.metadata_props}
+    del model.metadata_props[:]
+    onnx.helper.set_model_props(model, {k: v for k, v in props.items() if k != MODEL_KEY})
+    onnx.save(model, str(d / "policy.onnx"))
+    assert DIGEST_KEY in _onnx_meta(d) and MODEL_KEY not in _onnx_meta(d)
+    assert RLBackend(d, runtime="onnx").runtime == "onnx"
+    _edit_config(d, _obs_scale)  # the config is not covered by such a file
+    assert RLBackend(d, runtime="onnx").runtime == "onnx"
+    pol, _ = load_student(d)
+    nudged = make_policy([32, 32])
+    nudged.load_state_dict(_nudged(pol.state_dict()))
+    save_student(d, nudged, [32, 32])  # the weights are
+    with pytest.raises(CheckpointError, match=r"exported from other weights: htd_weights_sha256"):
+        RLBackend(d, runtime="onnx")
+    assert RLBackend(d).runtime == "torch"
+
+
+def test_export_takes_the_config_given_or_the_one_beside_it(tmp_path: Path) -> None:
+    from training.lbc.train import export_onnx
+
+    pol = make_policy([16])
+    d = save_student(tmp_path / "ck", pol, [16])
+    config = json.loads((d / "config.json").read_text())
+    assert export_onnx(pol, d / "policy.onnx", config | {"extra": {"x": 1}})
+    assert _onnx_meta(d)[MODEL_KEY] == model_digest(pol.state_dict(), config)
+    assert RLBackend(d, runtime="onnx").runtime == "onnx"
+    assert not export_onnx(pol, tmp_path / "elsewhere.onnx")  # no config.json there
+    assert not (tmp_path / "elsewhere.onnx").exists()
 
 
 def test_auto_runtime_falls_back_to_torch_without_onnxruntime(

@@ -101,6 +101,12 @@ def test_dagger_student_loads_in_the_rl_backend(teacher_dir: Path, tmp_path: Pat
     if (out / "policy.onnx").exists():
         onnx = pytest.importorskip("onnx")
         onnx.checker.check_model(str(out / "policy.onnx"))
+        # the resumed run's export carries the digests of its own weights and config.json
+        props = {p.key: p.value for p in onnx.load(str(out / "policy.onnx")).metadata_props}
+        policy, config = rl.load_student_with_config(out)
+        assert props[rl.DIGEST_KEY] == rl.weights_digest(policy.state_dict())
+        assert props[rl.MODEL_KEY] == rl.model_digest(policy.state_dict(), config)
+        assert rl.RLBackend(out, runtime="onnx").runtime == "onnx"
 
 
 def test_cli_overrides_and_errors(tmp_path: Path) -> None:

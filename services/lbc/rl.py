@@ -27,13 +27,16 @@ training next to the weights) in ONNX Runtime, "torch" runs the weights in PyTor
 (default) takes ONNX Runtime when the checkpoint has `policy.onnx`, since it is the faster
 of the two here (`python -m services.lbc.bench_runtime`: ~12 against ~50 us a call at batch
 1 on one thread). The weights and spec are validated either way, and policy.onnx must be
-the export of these weights: training stores `weights_digest` of the weights it exported in
-the ONNX model's metadata (`DIGEST_KEY`), and a file whose digest differs from the loaded
-weights' is refused, however close its actions. Files without the digest (older exports)
-are held to the numeric check alone; files with a matching digest get it too, as a second
-guard (it is cheap and catches a graph that does not compute this MLP): the graph must give
-the weights' actions to `ONNX_TOL` on probe observations. An ONNX file that fails either
-check is refused under "onnx" and skipped, with a warning, under "auto".
+the export of this checkpoint: training stores in the ONNX model's metadata
+`model_digest` of the weights and config.json it exported (`MODEL_KEY`; the config less
+its free provenance `extra`, as canonical JSON) and `weights_digest` of the weights alone
+(`DIGEST_KEY`), and a file whose digests differ from the loaded checkpoint's is refused,
+however close its actions: other weights, or the same weights under a changed activation
+or spec (obs_scale included). Older exports carry only `DIGEST_KEY` (held to the weights
+alone) or neither (held to the numeric check alone). Every file gets the numeric check
+too, as a second guard (it is cheap and catches a graph that does not compute this MLP):
+the graph must give the weights' actions to `ONNX_TOL` on probe observations. An ONNX file
+that fails a check is refused under "onnx" and skipped, with a warning, under "auto".
 """
 
 from __future__ import annotations
@@ -67,6 +70,9 @@ RUNTIMES: Final = ("auto", "onnx", "torch")
 ONNX_TOL: Final = 1e-3
 #: policy.onnx metadata key holding `weights_digest` of the weights it was exported from
 DIGEST_KEY: Final = "htd_weights_sha256"
+#: policy.onnx metadata key holding `model_digest` of the weights and config.json it was
+#: exported from (exports before it carry only DIGEST_KEY)
+MODEL_KEY: Final = "htd_model_sha256"
 log = logging.getLogger(__name__)
 PROPRIO_BLOCKS: Final = (("ang_vel", 3), ("gravity", 3), ("q", 15), ("dq", 15), ("action", 15))
 OBS_BLOCKS: Final = (
@@ -183,7 +189,16 @@ def save_student(
 
 
 def load_student(directory: str | os.PathLike[str]) -> tuple[torch.nn.Module, dict[str, Any]]:
-    """Load and validate a student checkpoint; raises CheckpointError naming every problem."""
+    """Load and validate a student checkpoint; raises CheckpointError naming every problem.
+    Returns the policy (eval mode) and the spec."""
+    policy, meta = load_student_with_config(directory)
+    return policy, meta["spec"]
+
+
+def load_student_with_config(
+    directory: str | os.PathLike[str],
+) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """`load_student`, returning the whole config.json (as parsed) instead of its spec."""
     d = Path(directory)
     if not (d / CONFIG_FILE).is_file() or not (d / WEIGHTS_FILE).is_file():
         raise CheckpointError(f"{d}: not an LBC checkpoint (needs {CONFIG_FILE} and "
@@ -205,7 +220,7 @@ def load_student(directory: str | os.PathLike[str]) -> tuple[torch.nn.Module, di
         policy.load_state_dict(load_file(str(d / WEIGHTS_FILE)), strict=True)
     except (RuntimeError, OSError) as e:
         raise CheckpointError(f"{d}: weights do not fit policy {pol}: {e}") from e
-    return policy.eval(), meta["spec"]
+    return policy.eval(), meta
 
 
 def weights_digest(state: Mapping[str, torch.Tensor]) -> str:
@@ -220,6 +235,25 @@ def weights_digest(state: Mapping[str, torch.Tensor]) -> str:
         t = state[key].detach().cpu().contiguous()
         h.update(json.dumps([key, str(t.dtype), list(t.shape)]).encode() + b"\n")
         h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def model_config(config: Mapping[str, Any]) -> dict[str, Any]:
+    """The part of a config.json (as parsed) that `model_digest` covers: everything but the
+    free provenance `extra` (format, policy: layers and activation, spec: observation
+    layout and scales, action size and scale, joint order, default pose, rates...)."""
+    return {k: v for k, v in config.items() if k != "extra"}
+
+
+def model_digest(state: Mapping[str, torch.Tensor], config: Mapping[str, Any]) -> str:
+    """sha256 (hex) of a checkpoint: `weights_digest(state)`, then `model_config(config)` as
+    canonical JSON (sorted keys, no spaces, ASCII). The same weights and config give the
+    same digest whatever the file's key order, indentation or `extra`; any changed weight or
+    config value (an activation, a scale, a layer) changes it."""
+    canon = json.dumps(model_config(config), sort_keys=True, separators=(",", ":"))
+    h = hashlib.sha256(b"htd-lbc model digest 1\n")
+    h.update(weights_digest(state).encode() + b"\n")
+    h.update(canon.encode())
     return h.hexdigest()
 
 
@@ -321,7 +355,8 @@ class RLBackend:
         if threads > 0:
             torch.set_num_threads(threads)
         self._torch = torch
-        self.policy, self.spec = load_student(checkpoint)
+        self.policy, self.config = load_student_with_config(checkpoint)
+        self.spec: dict[str, Any] = self.config["spec"]
         self.checkpoint = str(checkpoint)
         self.obs = ObsBuilder(self.spec.get("obs_scale"))
         self.default = np.array(robot.DEFAULT_POSE[robot.LOWER])
@@ -348,11 +383,19 @@ class RLBackend:
         self._run, self.runtime = sess.run, "onnx"
 
     def _onnx_mismatch(self, sess: Any) -> str:
-        """Why `sess` is not the export of the loaded weights ("" when it is)."""
-        stored = sess.get_modelmeta().custom_metadata_map.get(DIGEST_KEY)
-        if stored is not None and stored != (have := weights_digest(self.policy.state_dict())):
+        """Why `sess` is not the export of the loaded checkpoint ("" when it is)."""
+        meta = sess.get_modelmeta().custom_metadata_map
+        state = self.policy.state_dict()
+        stored, have = meta.get(DIGEST_KEY), weights_digest(state)
+        if stored is not None and stored != have:
             return (f"{ONNX_FILE} does not match {WEIGHTS_FILE} (exported from other weights: "
                     f"{DIGEST_KEY} {stored[:12]}... != {have[:12]}...)")  # fmt: skip
+        model = meta.get(MODEL_KEY)
+        if model is not None and model != (mhave := model_digest(state, self.config)):
+            # every export with MODEL_KEY has DIGEST_KEY too: if it is there, the weights match
+            what = "another config" if stored is not None else "another config or other weights"
+            return (f"{ONNX_FILE} does not match {CONFIG_FILE} (exported with {what}: "
+                    f"{MODEL_KEY} {model[:12]}... != {mhave[:12]}...)")  # fmt: skip
         if (err := onnx_mismatch(sess, self.policy)) > ONNX_TOL:
             return f"{ONNX_FILE} does not match {WEIGHTS_FILE} (max diff {err:.3g})"
         return ""

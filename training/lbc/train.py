@@ -21,6 +21,7 @@ import logging
 import os
 import time
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -261,10 +262,15 @@ def save_student_run(d: Path, dag: Dagger, meta: dict[str, Any], onnx: bool = Fa
         export_onnx(dag.student, d / "policy.onnx")
 
 
-def export_onnx(policy: torch.nn.Module, path: Path) -> bool:
-    """policy.onnx (input "obs" (B, 160), output "action" (B, 15)), with `rl.weights_digest`
-    of the exported weights in its metadata under `rl.DIGEST_KEY` (the rl backend refuses it
-    beside other weights); False without onnx."""
+def export_onnx(
+    policy: torch.nn.Module, path: Path, config: Mapping[str, Any] | None = None
+) -> bool:
+    """policy.onnx (input "obs" (B, 160), output "action" (B, 15)), carrying in its metadata
+    `rl.weights_digest` of the exported weights under `rl.DIGEST_KEY` and `rl.model_digest`
+    of the weights and the checkpoint's config under `rl.MODEL_KEY` (the rl backend refuses
+    it beside other weights or another config). config: the checkpoint's config.json as
+    parsed; default: the config.json in `path`'s folder, read here. False without onnx or
+    when the export fails (the old file, if any, is kept)."""
     try:
         import onnx
     except ImportError:
@@ -272,7 +278,11 @@ def export_onnx(policy: torch.nn.Module, path: Path) -> bool:
     try:
         for name in ("onnx_ir", "onnxscript"):  # their INFO lines flood the training log
             logging.getLogger(name).setLevel(logging.WARNING)
-        digest = rl.weights_digest(policy.state_dict())
+        if config is None:
+            config = json.loads((path.parent / rl.CONFIG_FILE).read_text())
+        state = policy.state_dict()
+        digests = {rl.DIGEST_KEY: rl.weights_digest(state),
+                   rl.MODEL_KEY: rl.model_digest(state, config)}  # fmt: skip
         tmp = path.with_name(path.name + ".tmp")
         batch = torch.export.Dim("batch")
         torch.onnx.export(policy.eval(), (torch.zeros(2, rl.OBS_DIM),), str(tmp),
@@ -280,7 +290,7 @@ def export_onnx(policy: torch.nn.Module, path: Path) -> bool:
                           dynamic_shapes={"obs": {0: batch}}, dynamo=True,
                           external_data=False)  # fmt: skip
         model = onnx.load(str(tmp))
-        props = {p.key: p.value for p in model.metadata_props} | {rl.DIGEST_KEY: digest}
+        props = {p.key: p.value for p in model.metadata_props} | digests
         onnx.helper.set_model_props(model, props)
         onnx.save(model, str(tmp))
         os.replace(tmp, path)
