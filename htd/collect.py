@@ -5,7 +5,12 @@ events and prints each finished episode's success and score, with a progress bar
 episodes have ended, then stops everything. The sim is told to hold after N episodes
 (`sim.episodes`), so that no episode N + 1 starts and leaves a cut-short file; a run stopped
 early (Ctrl-C, timeout) names the episode it cut short, whose file the recorder marks
-`complete = false`.
+`complete = false`, once the last episode events have come in (`drain`).
+
+The sim is not restarted if it exits (`without_restart`; eval's profile too): a new sim
+process would start its seeds and episode count over and record episodes twice. Instead
+the run stops with an error naming the episodes recorded and the command that collects
+the rest.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +41,25 @@ def _with_overrides(profile: Profile, over: dict[str, dict[str, Any]]) -> Profil
         dataclasses.replace(s, config={**s.config, **over.get(s.name, {})}) for s in profile.service
     )
     return dataclasses.replace(profile, service=services)
+
+
+def without_restart(profile: Profile, name: str = "sim") -> Profile:
+    """`profile` with service `name` not restarted when it exits: a restarted sim starts
+    its seeds (`seed`, `seeds`) and its `episodes` count over, so the episodes it had
+    already run would be recorded twice."""
+    services = tuple(
+        dataclasses.replace(s, restart=False) if s.name == name else s for s in profile.service
+    )
+    return dataclasses.replace(profile, service=services)
+
+
+def exit_code(sup: Supervisor, name: str = "sim") -> int | None:
+    """The exit code of service `name` once the supervisor has seen its process end (it
+    polls every child), else None (running, or not started yet)."""
+    for c in sup.children:
+        if c.spec.name == name and c.proc is not None:
+            return c.proc.returncode
+    return None
 
 
 def check_task(task: str) -> None:
@@ -72,7 +97,7 @@ def build_profile(
         if not isinstance(cfg, dict):
             raise ConfigError(f"--set {name}: expected SERVICE.KEY=VALUE")
         over.setdefault(name, {}).update(cfg)
-    p = _with_overrides(base, over)
+    p = without_restart(_with_overrides(base, over))
     check_service_configs(p)
     return p
 
@@ -88,15 +113,74 @@ def collected(ev: EpisodeEvent) -> bool:
     return int(ev.event) == 1 and text(ev.reason) not in NOT_COUNTED
 
 
+def tally(ev: EpisodeEvent, started: dict[int, int], results: list[dict[str, Any]]) -> bool:
+    """Take one episode event into `started` (episode -> seed, from the start events) and
+    `results` (one per collected episode); whether it added a result."""
+    if int(ev.event) == 0:
+        started[int(ev.episode)] = int(ev.seed)
+    if not collected(ev):
+        return False
+    results.append({
+        "episode": int(ev.episode),
+        "seed": int(ev.seed),
+        "success": bool(ev.success),
+        "score": round(float(ev.score), 3),
+        "reason": text(ev.reason),
+    })  # fmt: skip
+    return True
+
+
+def drain(
+    events: Any, see: Callable[[EpisodeEvent], Any], wait_s: float = 0.5, max_s: float = 5.0
+) -> None:
+    """Give `see` the episode events still queued or in flight once the profile is down
+    (the sim's last stop, the start of the episode it cut short): until none has come for
+    `wait_s`, at most `max_s` [s]."""
+    t_end = time.monotonic() + max_s
+    while time.monotonic() < t_end and (ev := events.recv(timeout=wait_s)) is not None:
+        see(ev)
+
+
 def cut_short(started: dict[int, int], results: list[dict[str, Any]]) -> dict[int, int]:
     """The episodes (-> seed) that started but did not finish during the run."""
     finished = {r["episode"] for r in results}
     return {e: s for e, s in started.items() if e not in finished}
 
 
+def sim_exited(
+    code: int,
+    task: str,
+    episodes: int,
+    out: str,
+    seed: int,
+    cut: dict[int, int],
+    results: list[dict[str, Any]],
+) -> str:
+    """The error of a run whose sim exited: what was recorded, and the command that
+    collects the rest, from the seed cut short (else the one after the last finished)."""
+    seeds = ", ".join(str(r["seed"]) for r in results) or "none"
+    nxt = cut[max(cut)] if cut else results[-1]["seed"] + 1 if results else seed
+    return (f"collect: the sim exited (code {code}) after {len(results)} of {episodes} "
+            f"episodes (seeds {seeds}); it is not restarted, since a new sim would start its "
+            "seeds over and record episodes twice. To collect the other "
+            f"{episodes - len(results)}: htd collect --task {task} --episodes "
+            f"{episodes - len(results)} --seed {nxt} --out {out} (with the same --set "
+            "options), or run `htd results` again")  # fmt: skip
+
+
 def _bar(done: int, total: int, width: int = 24) -> str:
     filled = int(width * done / max(total, 1))
     return "[" + "#" * filled + "." * (width - filled) + f"] {done}/{total}"
+
+
+def _progress(results: list[dict[str, Any]], episodes: int) -> None:
+    r = results[-1]
+    print(
+        f"{_bar(len(results), episodes)} seed {r['seed']}: "
+        f"{'success' if r['success'] else 'fail'} score {r['score']:.2f} ({r['reason']})",
+        file=sys.stderr,
+        flush=True,
+    )
 
 
 def collect_main(
@@ -118,6 +202,11 @@ def collect_main(
     sup = Supervisor(prof)
     results: list[dict[str, Any]] = []
     started: dict[int, int] = {}  # episode -> seed, from the start events
+
+    def see(ev: EpisodeEvent) -> None:
+        if tally(ev, started, results):
+            _progress(results, episodes)
+
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -127,37 +216,25 @@ def collect_main(
         thread.start()
         t0 = time.monotonic()
         print(f"collecting {episodes} {task} episodes into {out}", file=sys.stderr)
+        code: int | None = None
         while len(results) < episodes and not stop.is_set() and thread.is_alive():
             if timeout_s is not None and time.monotonic() - t0 > timeout_s:
                 print("collect: timed out", file=sys.stderr)
                 break
-            ev = events.recv(timeout=0.2)
-            if ev is not None and int(ev.event) == 0:
-                started[int(ev.episode)] = int(ev.seed)
-            if ev is None or not collected(ev):
-                continue
-            r = {
-                "episode": int(ev.episode),
-                "seed": int(ev.seed),
-                "success": bool(ev.success),
-                "score": round(float(ev.score), 3),
-                "reason": text(ev.reason),
-            }
-            results.append(r)
-            print(
-                f"{_bar(len(results), episodes)} seed {r['seed']}: "
-                f"{'success' if r['success'] else 'fail'} score {r['score']:.2f} "
-                f"({r['reason']})",
-                file=sys.stderr,
-                flush=True,
-            )
+            if (code := exit_code(sup)) is not None:
+                break
+            if (ev := events.recv(timeout=0.2)) is not None:
+                see(ev)
         sup.stop()
         thread.join(timeout=60)
+        drain(events, see)  # the last events, or the report below misses or misnames one
     cut = cut_short(started, results)
+    if code is not None:
+        print(sim_exited(code, task, episodes, out, seed, cut, results), file=sys.stderr)
     for episode, ep_seed in cut.items():
         print(
-            f"collect: episode {episode} (seed {ep_seed}) was cut short by the stop; its file "
-            "is marked complete = false (training skips it by default)",
+            f"collect: episode {episode} (seed {ep_seed}) was cut short; its file is marked "
+            "complete = false (training skips it by default)",
             file=sys.stderr,
         )
     n_ok = sum(r["success"] for r in results)

@@ -16,6 +16,7 @@ from services.policy.eval import (
     eval_main,
     eval_seeds,
     interrupted,
+    sim_exited,
     summarize,
     table,
 )
@@ -54,6 +55,8 @@ def test_the_eval_profile_puts_the_policy_in_teleops_place(tmp_path: Path) -> No
     assert sim["seeds"] == [EVAL_SEED0 + 4, EVAL_SEED0 + 1] and sim["episodes"] == 2
     assert p.resolved(specs["policy"])["checkpoint"] == str(tmp_path.resolve())
     assert "recorder" in specs["policy"].after
+    # a restarted sim would start the seed list over and run seeds twice
+    assert not specs["sim"].restart and specs["lbc"].restart
     assert p.bus.rendezvous == "tcp/127.0.0.1:7999"
     with pytest.raises(ConfigError, match="no service 'teleop'"):
         build_eval_profile("insert_t", str(tmp_path), [EVAL_SEED0], overrides=["teleop.task=x"])
@@ -109,3 +112,11 @@ def test_an_outside_reset_request_ends_the_evaluation_with_a_reason() -> None:
     assert "episode 2 (seed 1000007)" in why and "sim/reset request" in why
     assert interrupted(ev(1, "done")) == interrupted(ev(1, "shutdown")) == ""
     assert interrupted(ev(0, "")) == ""
+
+
+def test_a_sim_exit_ends_the_evaluation_naming_the_seeds_left() -> None:
+    """The sim is not restarted (it would start the seed list over), so eval stops at its
+    exit and says which seeds are left to evaluate."""
+    why = sim_exited(-11, [EVAL_SEED0 + 4, EVAL_SEED0 + 1, EVAL_SEED0 + 9], 1)
+    assert "exited (code -11) after 1 of 3 seeds" in why
+    assert why.endswith(f"--seeds {EVAL_SEED0 + 1} {EVAL_SEED0 + 9}")

@@ -10,6 +10,8 @@ the sim's episode events and the policy's status. Seeds:
   whole run is deterministic, and with `--record` the files are exactly the evaluated
   episodes, all complete (no episode is started only to be ended by a request or cut
   short by the stop).
+- The sim is not restarted if it exits (a new sim would start the seed list over and run
+  seeds twice): the run stops with an error naming the seeds left to evaluate.
 - `--compare A B ...` runs the same seeds for each checkpoint, each in a fresh profile.
 """
 
@@ -30,7 +32,7 @@ from common.bus import BusConfig, ZenohBus
 from common.config import ConfigError, from_dict, merge, parse_overrides, to_dict
 from common.supervisor import Profile, ServiceSpec, Supervisor, check_service_configs, load_profile
 from common.wire import text
-from htd.collect import NOT_COUNTED, _with_overrides
+from htd.collect import NOT_COUNTED, _with_overrides, exit_code, without_restart
 
 EVAL_SEED0 = 1_000_000
 
@@ -81,7 +83,7 @@ def build_eval_profile(
             base = replace(base, bus=bus)
             continue
         over.setdefault(name, {}).update(cfg)
-    p = _with_overrides(base, over)
+    p = without_restart(_with_overrides(base, over))
     check_service_configs(p)
     return p
 
@@ -142,6 +144,9 @@ def run_episodes(
             if (reason := w.refused()) is not None:
                 error = f"policy refused the checkpoint: {reason}"
                 break
+            if (code := exit_code(sup)) is not None:
+                error = sim_exited(code, seeds, i)
+                break
             ev = w.events.recv(timeout=0.2)
             if ev is not None and (why := interrupted(ev)):
                 error = why
@@ -169,6 +174,15 @@ def interrupted(ev: m.EpisodeEvent) -> str:
         return (f"episode {int(ev.episode)} (seed {int(ev.seed)}) was ended by an outside "
                 "sim/reset request; evaluation needs the sim to itself")  # fmt: skip
     return ""
+
+
+def sim_exited(code: int, seeds: list[int], done: int) -> str:
+    """The error of a run whose sim exited after `done` of `seeds`. It is not restarted: a
+    new sim would start the seed list over, and run (and record) those seeds twice."""
+    rest = " ".join(map(str, seeds[done:]))
+    return (f"the sim exited (code {code}) after {done} of {len(seeds)} seeds; it is not "
+            "restarted, since a new sim would start the seed list over and run seeds twice; "
+            f"to evaluate the rest: --seeds {rest}")  # fmt: skip
 
 
 def _result(ev: m.EpisodeEvent, start_ns: int | None = None) -> dict[str, Any]:
