@@ -5,9 +5,10 @@
 Stages, each skipped when its output is already there (so a killed run resumes; the
 evaluation per seed):
 
-1. collect: `htd collect` until OUT/recordings holds `--demos` complete episodes (the
-   recorder's `complete` flag; a file cut short does not count, and its seed is collected
-   again): the seeds from `--collect-seed` on that no complete episode has;
+1. collect: `htd collect` until OUT/recordings holds `--demos` complete episodes (by
+   training's rule, `training.episodes.is_complete`: the recorder's `complete` flag, else
+   the file's episode events; a file cut short does not count, and its seed is collected
+   again): the seeds from `--collect-seed` on that no complete episode has, in one run;
 2. train: `htd train --preset P` for every preset on the successful episodes, resumed
    from OUT/runs/P/latest until it reaches `--steps`;
 3. eval: `htd eval` of each OUT/runs/P/latest on the same held-out seeds (evaluation
@@ -106,22 +107,30 @@ def episode_files(rec: Path) -> list[Path]:
 
 
 def complete_episodes(rec: Path) -> list[dict[str, str]]:
-    """The recorder's `episode` metadata of each file under `rec` marked `complete = true`.
-    A file cut short is marked false; one the recorder did not close (killed, crashed) has
-    no such record; one that cannot be read is left out as well."""
+    """The episode of each file under `rec` that holds a complete one, by the rule training
+    uses (`training.episodes.is_complete`): the recorder's `episode` metadata, or for a file
+    the recorder did not close (killed, crashed) or a session file, what its episode events
+    say, as strings like the recorder's. A file that cannot be read is left out."""
     from mcap.exceptions import McapError
 
-    from training.episodes import read_metadata
+    from training.episodes import episode_events, is_complete, judged_by_events, read_metadata
 
     out = []
     for path in episode_files(rec):
         try:
-            meta = read_metadata(path).get("episode", {})
+            meta = read_metadata(path)
+            by_events = judged_by_events(meta)
+            events = episode_events(path) if by_events else {}
         except (McapError, OSError):
             continue
-        if meta.get("complete") == "true":
-            out.append(meta)
+        if is_complete(meta, events):
+            out.append(_as_record(events) if by_events else meta["episode"])
     return out
+
+
+def _as_record(events: dict[str, Any]) -> dict[str, str]:
+    """Episode events (`training.episodes.episode_events`) as the recorder's strings."""
+    return {k: str(v).lower() if isinstance(v, bool) else str(v) for k, v in events.items()}
 
 
 def run_step(run: Path) -> int:
@@ -132,10 +141,10 @@ def run_step(run: Path) -> int:
     return int(latest.resolve().name.removeprefix("step_"))
 
 
-def collect_runs(done: list[int], demos: int, first: int) -> list[tuple[int, int]]:
-    """(first seed, episodes) of the `htd collect` runs that bring the complete episodes,
-    of seeds `done`, up to `demos`: the seeds from `first` on that none of them has (so a
-    cut-short episode's seed is collected again), in runs of consecutive seeds."""
+def missing_seeds(done: list[int], demos: int, first: int) -> list[int]:
+    """The seeds to collect to bring the complete episodes, of seeds `done`, up to `demos`:
+    the seeds from `first` on that none of them has (so a cut-short episode's seed is
+    collected again)."""
     taken = set(done)
     seeds: list[int] = []
     seed = first
@@ -143,23 +152,23 @@ def collect_runs(done: list[int], demos: int, first: int) -> list[tuple[int, int
         if seed not in taken:
             seeds.append(seed)
         seed += 1
-    runs: list[tuple[int, int]] = []
-    for seed in seeds:
-        if runs and runs[-1][0] + runs[-1][1] == seed:
-            runs[-1] = (runs[-1][0], runs[-1][1] + 1)
-        else:
-            runs.append((seed, 1))
-    return runs
+    return seeds
 
 
 def collect(args: argparse.Namespace, out: Path, state: State) -> None:
+    """One `htd collect` of the missing seeds (one start-up of the profile): consecutive
+    ones from `--seed`, others as the sim's seed list (`sim.seeds`)."""
     rec = out / "recordings"
-    done = [int(e["seed"]) for e in complete_episodes(rec)]
-    for seed, episodes in collect_runs(done, args.demos, args.collect_seed):
-        cmd = htd("collect", "--task", args.task, "--episodes", str(episodes),
-                  "--out", str(rec), "--seed", str(seed),
-                  *sum((["--set", s] for s in args.collect_set), []))  # fmt: skip
-        _run(state, "collect", cmd)
+    done = [int(e["seed"]) for e in complete_episodes(rec) if e.get("seed")]
+    seeds = missing_seeds(done, args.demos, args.collect_seed)
+    if not seeds:
+        return
+    cmd = htd("collect", "--task", args.task, "--episodes", str(len(seeds)),
+              "--out", str(rec), "--seed", str(seeds[0]))  # fmt: skip
+    if seeds != list(range(seeds[0], seeds[0] + len(seeds))):  # gaps: the sim's seed list
+        cmd += ["--set", f"sim.seeds=[{','.join(map(str, seeds))}]"]
+    cmd += sum((["--set", s] for s in args.collect_set), [])
+    _run(state, "collect", cmd)
 
 
 def train(args: argparse.Namespace, out: Path, state: State, preset: str) -> None:
@@ -271,8 +280,8 @@ def _eval(args: argparse.Namespace, out: Path, state: State, preset: str, dest: 
 
 
 def data_summary(rec: Path) -> dict[str, Any]:
-    """Count, successes and total sim duration of the complete episodes (from the recorder's
-    metadata); `partial`: the other files (cut short, e.g. by the sim's shutdown)."""
+    """Count, successes and total sim duration of the complete episodes
+    (`complete_episodes`); `partial`: the other files (cut short, e.g. by the sim's shutdown)."""
     done = complete_episodes(rec)
     # files that carry no sim stamps (e.g. training.synthetic's) add no time
     seconds = sum(int(e.get("stop_sim_ns", 0)) - int(e.get("start_sim_ns", 0)) for e in done) / 1e9

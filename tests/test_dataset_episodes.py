@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -11,12 +12,23 @@ from mcap.reader import make_reader
 
 from common import messages as m
 from common.wire import decode_any
+from services.recorder.recorder import Recorder
+from services.recorder.service import RecorderConfig
 from training import episodes as episodes_mod
 from training.dataset import ChunkDataset, StepSampler, episode_stats, split_episodes
-from training.episodes import load_episode, suffix_of, tick_times_ns
+from training.episodes import (
+    episode_events,
+    is_complete,
+    judged_by_events,
+    load_episode,
+    read_metadata,
+    suffix_of,
+    tick_times_ns,
+)
 from training.models import preset
 from training.processor import build_observation
 from training.synthetic import EpisodeWriter, write_synthetic_episode
+from training.train import wanted
 
 MS = 1_000_000
 CFG = preset("htd_no_touch_td", cameras=("head_left",), image_hw=(32, 32), horizon=3)
@@ -182,3 +194,80 @@ def test_split_holds_out_whole_episodes(tmp_path: Path) -> None:
         and not {e.source for e in train} & {e.source for e in val}
     )
     assert split_episodes(eps[:1], 0.2, seed=0) == (eps[:1], [])
+
+
+def _recorded(folder: Path, split: str, events: list[str], kill: str = "") -> Path:
+    """The one file the recorder writes from `events` ("start", or a stop's reason) at
+    2, 4, ... ms, with a command at 1, 3, 5, ... ms; `kill`: "flushed" or "unflushed", the
+    file as a SIGKILL leaves it after or before its chunk in progress was written (readable,
+    no closing records)."""
+    rec = Recorder(RecorderConfig(out_dir=str(folder), split=split))  # type: ignore[arg-type]
+    for k, what in enumerate(["", *events]):
+        if what:
+            ev = m.EpisodeEvent(event=int(what != "start"), task=b"insert_t", seed=7,
+                                success=1, reason=what.encode())  # fmt: skip
+            rec.feed(m.EPISODE.suffix, ev.encode(k, 2 * k * MS, 0), time.time_ns())
+        data = m.BodyCommand().encode(k, (2 * k + 1) * MS, 0)
+        rec.feed(m.CMD_BODY.suffix, data, time.time_ns())
+    if kill:
+        assert rec.file is not None
+        if kill == "flushed":
+            rec.file.flush()
+        rec.file.abandon()
+    else:
+        rec.close()
+    (path,) = folder.glob("*.mcap")
+    return path
+
+
+def _complete(path: Path) -> bool:
+    meta = read_metadata(path)
+    return is_complete(meta, episode_events(path) if judged_by_events(meta) else {})
+
+
+def test_a_session_file_the_recorder_closed_is_kept_by_the_default_filter(
+    tmp_path: Path,
+) -> None:
+    """`htd record --split none` stopped cleanly: complete, so `episodes = complete` keeps
+    it; the episode training takes from it (the first start to the stop after it) is
+    judged by its events."""
+    path = _recorded(tmp_path / "a", "none", ["start", "done"])
+    meta = read_metadata(path)
+    ep = episodes_mod.Episode(str(path), "0" * 64, tmp_path, {"metadata": meta,
+                                                            **episode_events(path)})  # fmt: skip
+    assert meta["episode"]["complete"] == "true" and wanted(ep, "complete")
+    assert _complete(path)
+    assert _complete(_recorded(tmp_path / "b", "none", []))  # no episodes: a plain recording
+    # begun mid-episode (its stop first), then stopped in the next: that one is cut short
+    path = _recorded(tmp_path / "c", "none", ["done", "start"])
+    assert read_metadata(path)["episode"]["complete"] == "true" and not _complete(path)
+    events = episode_events(_recorded(tmp_path / "d", "none", ["done", "start", "fallen"]))
+    assert (events["start_sim_ns"], events["stop_sim_ns"], events["reason"]) == (
+        4 * MS, 6 * MS, "fallen")  # fmt: skip
+
+
+def test_a_file_the_recorder_never_closed_is_judged_by_its_events(tmp_path: Path) -> None:
+    """The one rule of training and `htd results` (`is_complete`), on files a killed
+    recorder leaves (no `episode` record), and on files without any recorder metadata."""
+    assert not _complete(_recorded(tmp_path / "a", "episode", ["start"], kill="flushed"))
+    # opened at a start that never reached the disk: cut short, not "no episode"
+    assert not _complete(_recorded(tmp_path / "b", "episode", ["start"], kill="unflushed"))
+    assert _complete(_recorded(tmp_path / "c", "none", ["start", "done"], kill="flushed"))
+    assert not _complete(_recorded(tmp_path / "d", "none", ["start"], kill="flushed"))
+
+    def events_only(name: str, *reasons: str) -> Path:
+        path = tmp_path / f"{name}.mcap"
+        with EpisodeWriter(path) as w:
+            for k, reason in enumerate(reasons):
+                w.write(m.EPISODE, m.EpisodeEvent(event=int(reason != "start"), seed=3,
+                                                  reason=reason.encode()), k * MS)  # fmt: skip
+        return path
+
+    got = {why: _complete(events_only(why, "start", why)) for why in
+           ("done", "fallen", "timeout", "shutdown", "request")}  # fmt: skip
+    # as the recorder marks them: only the sim's shutdown cuts an episode short (an operator
+    # may end each demonstration with a reset request)
+    assert got == {"done": True, "fallen": True, "timeout": True, "shutdown": False,
+                   "request": True}  # fmt: skip
+    assert not _complete(events_only("cut", "start"))
+    assert _complete(events_only("plain"))  # no episode events: not an episode recording

@@ -187,7 +187,28 @@ def test_split_none_writes_one_file_with_every_episode(tmp_path: Path) -> None:
     assert len(rec.files) == 1 and rec.files[0].name.startswith("session_")
     msgs, meta = contents(rec.files[0])
     assert len(msgs) == 7
-    assert [e["complete"] for e in meta["episode"]] == ["true", "true", "false"]
+    # one record per episode, then the session's: closed by the recorder, so complete
+    assert [e["complete"] for e in meta["episode"]] == ["true", "true", "true"]
+    assert [e["episode"] for e in meta["episode"]] == ["1", "2", ""]
+    assert meta["episode"][-1]["reason"] == "recorder stopped"
+
+
+def test_a_session_stopped_mid_episode_is_complete_and_its_last_episode_cut_short(
+    tmp_path: Path,
+) -> None:
+    """`htd record --split none` stopped (Ctrl-C, SIGTERM) while the sim is in an episode:
+    the episode gets its cut-short record, the session file is complete (readers take the
+    last record: training's default `episodes = complete` keeps the file)."""
+    rec, feed = recorder(tmp_path, split="none")
+    feed.start(episode=1)
+    feed.stop(episode=1)
+    feed.start(episode=2)
+    feed.put(m.CMD_BODY, m.BodyCommand())
+    rec.close()
+    _, meta = contents(rec.files[0])
+    got = [(e["episode"], e["complete"], e["reason"]) for e in meta["episode"]]
+    assert got == [("1", "true", "done"), ("2", "false", "recorder stopped"),
+                   ("", "true", "recorder stopped")]  # fmt: skip
 
 
 def test_stopping_mid_episode_closes_the_file_as_incomplete(tmp_path: Path) -> None:

@@ -238,3 +238,4 @@ def test_in_lockstep_the_recorder_never_holds_up_the_clock(procs, rendezvous, tm
     msgs, meta, _ = read_file(next(tmp_path.glob("session_*.mcap")))
     assert sum(ch.topic == "htd/g1/clock" for ch, _ in msgs) == steps
     assert meta["recorder_stats"]["gaps"] == "0"
+    assert meta["episode"]["complete"] == "true"  # a session file SIGTERM closed: complete

@@ -11,6 +11,7 @@ import pytest
 
 from common import messages as m
 from htd import results
+from htd.collect import build_profile
 from services.policy.eval import summarize
 from training.synthetic import EpisodeWriter
 
@@ -116,22 +117,61 @@ def test_cut_short_files_do_not_count_and_their_seeds_are_collected_again(
     rec.mkdir(parents=True)
     for seed in range(5):
         _episode(rec, seed, complete=seed not in (2, 4))
-    (rec / "killed.mcap").write_bytes(b"")  # the recorder never closed it: no metadata
+    (rec / "killed.mcap").write_bytes(b"")  # unreadable: counts as no episode
     calls: list[list[str]] = []
     monkeypatch.setattr(results, "_run", _fake_run(calls))
     argv = ["--out", str(out), "--demos", "5", "--presets", "act", "--stages", "collect",
-            "--doc", str(tmp_path / "r.md")]  # fmt: skip
+            "--collect-set", "sim.width=96", "--doc", str(tmp_path / "r.md")]  # fmt: skip
     assert results.main(argv) == 0
-    runs = [(c[c.index("--seed") + 1], c[c.index("--episodes") + 1]) for c in calls]
-    assert runs == [("2", "1"), ("4", "1")]
+    # one `htd collect` (one start-up) for both gaps: the sim is given the seed list
+    assert calls == [["collect", "--task", "insert_t", "--episodes", "2",
+                      "--out", str(rec), "--seed", "2", "--set", "sim.seeds=[2,4]",
+                      "--set", "sim.width=96"]]  # fmt: skip
+    prof = build_profile("collect", "insert_t", 2, str(rec), None, calls[0][10::2], episodes=2)
+    sim = next(s for s in prof.service if s.name == "sim")
+    assert (sim.config["seed"], sim.config["seeds"], sim.config["episodes"]) == (2, [2, 4], 2)
 
 
-def test_collect_runs_fill_the_missing_seeds_in_order() -> None:
-    assert results.collect_runs([0, 1, 2], 5, 0) == [(3, 2)]
-    assert results.collect_runs([0, 1, 3], 6, 0) == [(2, 1), (4, 2)]
-    assert results.collect_runs([], 3, 10) == [(10, 3)]
-    assert results.collect_runs([0, 1], 4, 10) == [(10, 2)]  # other seeds count, block none
-    assert results.collect_runs([0, 1, 2], 2, 0) == []
+def _killed(rec: Path, seed: int, reason: str | None) -> Path:
+    """A file the recorder never closed (killed): its episode events, no `episode` record;
+    `reason` None: no stop event (killed mid-episode)."""
+    path = rec / f"insert_t_{seed}_killed.mcap"
+    ev = {"task": b"insert_t", "seed": seed, "episode": seed}
+    with EpisodeWriter(path) as w:
+        w.write(m.EPISODE, m.EpisodeEvent(event=0, **ev), 0)
+        if reason is not None:
+            w.write(m.EPISODE, m.EpisodeEvent(event=1, success=1, score=1.0,
+                                              reason=reason.encode(), **ev), 10**9)  # fmt: skip
+    return path
+
+
+def test_files_without_metadata_are_judged_by_their_events_as_training_does(
+    tmp_path: Path,
+) -> None:
+    """A recorder killed after the episode's stop (a rule's or a reset request's, as the
+    recorder marks them): complete; mid-episode, or after the sim's shutdown: not."""
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    _episode(rec, 0)
+    _killed(rec, 1, "done")
+    _killed(rec, 2, None)
+    _killed(rec, 3, "shutdown")
+    _killed(rec, 4, "request")
+    got = results.complete_episodes(rec)
+    assert [(e["seed"], e.get("reason")) for e in got] == [
+        ("0", "done"), ("1", "done"), ("4", "request")]  # fmt: skip
+    assert got[1]["success"] == "true" and got[1]["stop_sim_ns"] == str(10**9)
+    assert results.data_summary(rec) == {"episodes": 3, "successes": 3, "sim_seconds": 4.0,
+                                         "partial": 2}  # fmt: skip
+    assert results.missing_seeds([0, 1], 4, 0) == [2, 3]
+
+
+def test_missing_seeds_fill_in_order() -> None:
+    assert results.missing_seeds([0, 1, 2], 5, 0) == [3, 4]
+    assert results.missing_seeds([0, 1, 3], 6, 0) == [2, 4, 5]
+    assert results.missing_seeds([], 3, 10) == [10, 11, 12]
+    assert results.missing_seeds([0, 1], 4, 10) == [10, 11]  # other seeds count, block none
+    assert results.missing_seeds([0, 1, 2], 2, 0) == []
 
 
 def test_the_data_summary_counts_complete_episodes_only(tmp_path: Path) -> None:

@@ -20,7 +20,7 @@ import logging
 import os
 import shutil
 import tempfile
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
@@ -128,7 +128,9 @@ def _iter(path: str | os.PathLike[str], wanted: set[str]) -> Iterable[tuple[str,
 
 
 def _window(path: str | os.PathLike[str]) -> tuple[int | None, int | None, dict[str, Any]]:
-    """Start/stop sim times and info from the file's EpisodeEvent messages, if it has any."""
+    """Start/stop sim times and info from the file's EpisodeEvent messages, if it has any:
+    the first start and the first stop after it (a session file that began mid-episode
+    holds that episode's stop before any start)."""
     start = stop = None
     info: dict[str, Any] = {}
     for _, t, data in _iter(path, {m.EPISODE.suffix}):
@@ -137,10 +139,59 @@ def _window(path: str | os.PathLike[str]) -> tuple[int | None, int | None, dict[
         if int(ev.event) == 0 and start is None:
             start = t
             info.update(task=text(ev.task), seed=int(ev.seed), episode=int(ev.episode))
-        elif int(ev.event) == 1 and stop is None:
+        elif int(ev.event) == 1 and stop is None and start is not None:
             stop = t
             info.update(success=bool(ev.success), score=float(ev.score), reason=text(ev.reason))
     return start, stop, info
+
+
+#: stop reasons that cut an episode short: the sim's, for the episode it was in when it was
+#: stopped (services.recorder.recorder.SHUTDOWN)
+CUT_SHORT = ("shutdown",)
+
+
+def episode_events(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The file's episode as its events give it: `task`, `seed`, `episode` and
+    `start_sim_ns` of the first start, `success`, `score`, `reason` and `stop_sim_ns` of the
+    stop after it (each only if the file has that event)."""
+    start, stop, info = _window(path)
+    stamps = {"start_sim_ns": start, "stop_sim_ns": stop}
+    return info | {k: t for k, t in stamps.items() if t is not None}
+
+
+def _split(metadata: Mapping[str, Mapping[str, str]]) -> str | None:
+    """The recorder's `split` setting the file was written with (None: not the recorder's)."""
+    try:
+        config = json.loads(metadata["recorder"]["config"])
+    except (KeyError, ValueError):
+        return None
+    return config.get("split") if isinstance(config, dict) else None
+
+
+def judged_by_events(metadata: Mapping[str, Mapping[str, str]]) -> bool:
+    """Whether a file's episode events, not its `episode` record, say if it is complete:
+    a file with no such record (the recorder was killed before it closed the file) or a
+    session file (split = "none": its last record says only that the recorder closed it)."""
+    return "episode" not in metadata or _split(metadata) == "none"
+
+
+def is_complete(metadata: Mapping[str, Mapping[str, str]], events: Mapping[str, Any]) -> bool:
+    """Whether a recording holds a complete episode: the one rule of training's `episodes`
+    filter and of `htd results`. `metadata`: the file's records (`read_metadata`);
+    `events`: its `episode_events`, read only where `judged_by_events(metadata)`.
+
+    The recorder's `episode` record says so (`complete`); where the events judge, the
+    recorder's own rule applies: a start and a stop is complete, and a start without a stop,
+    or the sim's shutdown stop (`CUT_SHORT`), is cut short. (A reset request's stop counts,
+    as in the recorder: an operator may end every demonstration with one.) A file with no
+    start is not an episode recording and counts as complete, except one the recorder
+    opened per episode (split = "episode": opened at a start, so killed before the start
+    was written)."""
+    if not judged_by_events(metadata):
+        return metadata["episode"].get("complete", "true") == "true"
+    if "seed" not in events:  # no start event
+        return _split(metadata) != "episode"
+    return events.get("reason", "") not in ("", *CUT_SHORT)
 
 
 def decode_episode(

@@ -32,7 +32,7 @@ from training.models import HTD, build_model
 
 from .config import TrainConfig
 from .dataset import ChunkDataset, StepSampler, episode_stats, split_episodes
-from .episodes import Episode, find_episodes, load_episode
+from .episodes import Episode, find_episodes, is_complete, judged_by_events, load_episode
 from .processor import model_spec
 from .run_state import load_run_checkpoint, resolve_resume, save_run_checkpoint
 
@@ -69,18 +69,13 @@ def make_optimizer(model: HTD, cfg: TrainConfig) -> torch.optim.AdamW:
 
 
 def wanted(ep: Episode, which: str) -> bool:
-    """Whether an episode passes the `episodes` filter: the recorder's metadata, else (a
-    recorder killed before it closed the file) the file's episode events, where a start
-    without a stop, or the sim's "shutdown" stop, is an episode cut short. A file with
-    neither (not an episode recording) counts as complete."""
-    meta = ep.meta.get("metadata", {}).get("episode")
-    if meta is not None:
-        complete = meta.get("complete", "true") == "true"
-    else:
-        started = "seed" in ep.meta  # the start event's fields (episodes._window)
-        complete = not started or ep.meta.get("reason", "") not in ("", "shutdown")
-        meta = {}
-    success = meta.get("success", str(ep.meta.get("success", False)).lower()) == "true"
+    """Whether an episode passes the `episodes` filter, by `episodes.is_complete` (the rule
+    `htd results` counts by too): the recorder's `episode` record, else (a recorder killed
+    before it closed the file, or a session file) the file's episode events."""
+    meta = ep.meta.get("metadata", {})
+    complete = is_complete(meta, ep.meta)  # ep.meta holds the episode events' fields
+    record = {} if judged_by_events(meta) else meta["episode"]
+    success = record.get("success", str(ep.meta.get("success", False)).lower()) == "true"
     return which == "all" or (complete and (which == "complete" or success))
 
 

@@ -10,7 +10,9 @@ its metadata, and it is closed; an episode cut short (no stop event before the r
 stops, or the sim's "shutdown" stop) is marked `complete = false`. Messages outside an
 episode are *held* for up to `hold_s` and written at the beginning of the next episode's
 file (before its start event); older ones are dropped and counted (`held_dropped`).
-split = "none": one file for the session.
+split = "none": one file for the session, with an `episode` record per episode and, last,
+the session's own: `complete = true` once the recorder has closed the file (readers judge
+the episodes in it by their events).
 
 A write that fails (`OSError`: full disk, I/O error) stops recording: one error log line,
 `error` set (shown by `htd ps`), the file kept readable up to its last completed chunk,
@@ -44,6 +46,7 @@ if TYPE_CHECKING:
 log = logging.getLogger("htd.recorder")
 
 SHUTDOWN = "shutdown"  # the sim's stop reason for the episode it was in when stopped
+STOPPED = "recorder stopped"  # the reason recorded for a file the recorder closes on close()
 
 
 class Held(NamedTuple):
@@ -133,9 +136,15 @@ class Recorder:
             self._dirty = False
 
     def close(self) -> None:
-        """Finish the open file (its episode marked incomplete) and stop."""
+        """Finish the open file and stop. An episode in progress is cut short (marked
+        incomplete); a session file (split = "none") ends with the session's record, complete."""
+        session = self.cfg.split == "none"
+        if self.file is not None and session and self._start is not None:
+            meta = self._episode_meta(None, STOPPED)
+            self._guard(lambda: self._file_add_metadata("episode", meta))
+            self._start = None
         if self.file is not None:
-            self._close_file(None, "recorder stopped")
+            self._close_file(None, STOPPED, session=session)
         dropped = len(self._held)
         if dropped:
             self.session.held_dropped += dropped
@@ -265,11 +274,11 @@ class Recorder:
         self._last_flush = time.monotonic()
         log.info("recording to %s", path)
 
-    def _close_file(self, stop: EpisodeEvent | None, reason: str) -> None:
+    def _close_file(self, stop: EpisodeEvent | None, reason: str, session: bool = False) -> None:
         f = self.file
         assert f is not None
         try:
-            f.add_metadata("episode", self._episode_meta(stop, reason))
+            f.add_metadata("episode", self._episode_meta(stop, reason, session))
             f.add_metadata("recorder_stats", self.window.metadata())
             f.close()
         except OSError as e:
@@ -280,10 +289,14 @@ class Recorder:
         self.window = Stats()
         log.info("closed %s (%d messages, %.1f MB)", f.path, f.messages, f.size / 1e6)
 
-    def _episode_meta(self, stop: EpisodeEvent | None, reason: str) -> dict[str, str]:
+    def _episode_meta(
+        self, stop: EpisodeEvent | None, reason: str, session: bool = False
+    ) -> dict[str, str]:
+        """An episode's record; `session`: the record that closes a session file, complete
+        (it names no episode: each had its own at its stop, or at close when cut short)."""
         start = self._start[0] if self._start is not None else None
         ev = start if start is not None else stop  # the file is named after the start
-        complete = stop is not None and start is not None and reason != SHUTDOWN
+        complete = session or (stop is not None and start is not None and reason != SHUTDOWN)
         meta = {
             "task": text(ev.task) if ev is not None else "",
             "seed": str(int(ev.seed)) if ev is not None else "",
