@@ -113,11 +113,20 @@ def collected(ev: EpisodeEvent) -> bool:
     return int(ev.event) == 1 and text(ev.reason) not in NOT_COUNTED
 
 
-def tally(ev: EpisodeEvent, started: dict[int, int], results: list[dict[str, Any]]) -> bool:
-    """Take one episode event into `started` (episode -> seed, from the start events) and
-    `results` (one per collected episode); whether it added a result."""
+def tally(
+    ev: EpisodeEvent,
+    started: dict[int, int],
+    results: list[dict[str, Any]],
+    requested: dict[int, int],
+) -> bool:
+    """Take one episode event into `started` (episode -> seed, from the start events),
+    `results` (one per collected episode) and `requested` (episode -> seed of those an
+    outside `sim/reset` request ended: not counted, but their files are complete); whether
+    it added a result."""
     if int(ev.event) == 0:
         started[int(ev.episode)] = int(ev.seed)
+    elif text(ev.reason) == "request":
+        requested[int(ev.episode)] = int(ev.seed)
     if not collected(ev):
         return False
     results.append({
@@ -141,10 +150,13 @@ def drain(
         see(ev)
 
 
-def cut_short(started: dict[int, int], results: list[dict[str, Any]]) -> dict[int, int]:
-    """The episodes (-> seed) that started but did not finish during the run."""
+def cut_short(
+    started: dict[int, int], results: list[dict[str, Any]], requested: dict[int, int]
+) -> dict[int, int]:
+    """The episodes (-> seed) that started but did not finish during the run: neither
+    collected nor ended by a reset request (`tally`)."""
     finished = {r["episode"] for r in results}
-    return {e: s for e, s in started.items() if e not in finished}
+    return {e: s for e, s in started.items() if e not in finished and e not in requested}
 
 
 def sim_exited(
@@ -202,9 +214,10 @@ def collect_main(
     sup = Supervisor(prof)
     results: list[dict[str, Any]] = []
     started: dict[int, int] = {}  # episode -> seed, from the start events
+    requested: dict[int, int] = {}  # episode -> seed, ended by a sim/reset request
 
     def see(ev: EpisodeEvent) -> None:
-        if tally(ev, started, results):
+        if tally(ev, started, results, requested):
             _progress(results, episodes)
 
     stop = threading.Event()
@@ -228,9 +241,15 @@ def collect_main(
         sup.stop()
         thread.join(timeout=60)
         drain(events, see)  # the last events, or the report below misses or misnames one
-    cut = cut_short(started, results)
+    cut = cut_short(started, results, requested)
     if code is not None:
         print(sim_exited(code, task, episodes, out, seed, cut, results), file=sys.stderr)
+    for episode, ep_seed in requested.items():
+        print(
+            f"collect: episode {episode} (seed {ep_seed}) was ended by a sim/reset request and "
+            "not counted; its file is marked complete (training keeps it by default)",
+            file=sys.stderr,
+        )
     for episode, ep_seed in cut.items():
         print(
             f"collect: episode {episode} (seed {ep_seed}) was cut short; its file is marked "

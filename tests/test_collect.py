@@ -59,8 +59,9 @@ def test_the_sim_is_told_how_many_episodes_to_run(tmp_path: Path) -> None:
 def test_episodes_started_and_not_finished_are_cut_short() -> None:
     started = {0: 10, 1: 11, 2: 12}
     results = [{"episode": 0, "seed": 10}, {"episode": 1, "seed": 11}]
-    assert cut_short(started, results) == {2: 12}
-    assert cut_short(started, [*results, {"episode": 2, "seed": 12}]) == {}
+    assert cut_short(started, results, {}) == {2: 12}
+    assert cut_short(started, [*results, {"episode": 2, "seed": 12}], {}) == {}
+    assert cut_short(started, results[:1], {1: 11}) == {2: 12}  # 1: ended by a request
 
 
 def test_only_stops_by_the_sims_rules_are_collected_episodes() -> None:
@@ -96,11 +97,30 @@ def test_the_cut_short_report_waits_for_the_last_episode_events() -> None:
     missed episode 1 (cut short); drained, it names episode 1."""
     started: dict[int, int] = {}
     results: list[dict] = []
-    assert not tally(ev(0, 0, 5), started, results)
-    assert cut_short(started, results) == {0: 5}  # what the report said
+    requested: dict[int, int] = {}
+    assert not tally(ev(0, 0, 5), started, results, requested)
+    assert cut_short(started, results, requested) == {0: 5}  # what the report said
     late = _Queue([ev(1, 0, 5, "done"), ev(0, 1, 6), ev(1, 1, 6, "shutdown")])
-    drain(late, lambda e: tally(e, started, results), wait_s=0.01)
-    assert [r["seed"] for r in results] == [5] and cut_short(started, results) == {1: 6}
+    drain(late, lambda e: tally(e, started, results, requested), wait_s=0.01)
+    assert [r["seed"] for r in results] == [5]
+    assert cut_short(started, results, requested) == {1: 6} and requested == {}
+
+
+def test_an_episode_a_reset_request_ended_is_not_counted_nor_cut_short() -> None:
+    """An outside `sim/reset` ends episode 1: not collected, but its stop was written, so
+    the recorder marks its file complete; only episode 3, stopped by the shutdown, and
+    episode 4, whose stop never came, are cut short."""
+    started: dict[int, int] = {}
+    results: list[dict] = []
+    requested: dict[int, int] = {}
+    events = [ev(0, 0, 5), ev(1, 0, 5, "done"), ev(0, 1, 6), ev(1, 1, 6, "request"),
+              ev(0, 2, 40), ev(1, 2, 40, "timeout"), ev(0, 3, 41), ev(1, 3, 41, "shutdown"),
+              ev(0, 4, 42)]  # fmt: skip
+    added = [tally(e, started, results, requested) for e in events]
+    assert added == [False, True, False, False, False, True, False, False, False]
+    assert [r["seed"] for r in results] == [5, 40]
+    assert requested == {1: 6}
+    assert cut_short(started, results, requested) == {3: 41, 4: 42}
 
 
 def test_a_sim_exit_names_what_was_recorded_and_the_rerun() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -17,10 +18,13 @@ from services.recorder.service import RecorderConfig
 from training import episodes as episodes_mod
 from training.dataset import ChunkDataset, StepSampler, episode_stats, split_episodes
 from training.episodes import (
+    Window,
     episode_events,
+    episode_windows,
     is_complete,
     judged_by_events,
     load_episode,
+    load_file_episodes,
     read_metadata,
     suffix_of,
     tick_times_ns,
@@ -161,6 +165,11 @@ def test_the_cache_decodes_each_file_once(tmp_path: Path, monkeypatch: pytest.Mo
     assert again.folder == first.folder and len(again) == len(first) == 16
     assert again.meta["metadata"]["episode"]["task"] == "synthetic"
     assert again.meta["reason"] == "done" and again.meta["task"] == "synthetic"
+    # a file of one episode: that episode, in the folder it has always had
+    (only,), errors = load_file_episodes(path, CFG)
+    assert not errors and only.folder == first.folder and only.meta == first.meta
+    assert only.folder.name.endswith(episodes_mod.cache_key(first.sha256, CFG, 30.0))
+    assert "part" not in only.meta
     other = preset("htd_no_touch_td", cameras=("head_left",), image_hw=(40, 40), horizon=3)
     monkeypatch.undo()
     assert load_episode(path, other).folder != first.folder  # image size is in the key
@@ -229,8 +238,8 @@ def test_a_session_file_the_recorder_closed_is_kept_by_the_default_filter(
     tmp_path: Path,
 ) -> None:
     """`htd record --split none` stopped cleanly: complete, so `episodes = complete` keeps
-    it; the episode training takes from it (the first start to the stop after it) is
-    judged by its events."""
+    it; its episodes (each start and the stop after it) are judged by their events; the
+    first one is what `htd results` counts."""
     path = _recorded(tmp_path / "a", "none", ["start", "done"])
     meta = read_metadata(path)
     ep = episodes_mod.Episode(str(path), "0" * 64, tmp_path, {"metadata": meta,
@@ -271,3 +280,108 @@ def test_a_file_the_recorder_never_closed_is_judged_by_its_events(tmp_path: Path
                    "request": True}  # fmt: skip
     assert not _complete(events_only("cut", "start"))
     assert _complete(events_only("plain"))  # no episode events: not an episode recording
+
+
+#: the episodes of `_session`: seed, start and stop [ms] (None: no stop), stop reason
+SESSION = [(7, 0, 300, "done"), (8, 400, None, ""), (9, 600, 1000, "request")]
+
+
+def _session(folder: Path) -> Path:
+    """A session file (split = "none") as the recorder writes it, holding the episodes of
+    `SESSION`: every stream every 10 ms from 0 to 1100 ms, carrying the seed of the episode
+    it is in (-1 between episodes) in its values. Seed 8's episode has no stop (the sim
+    restarted): cut short. Small chunks, so that most hold no episode event."""
+    cfg = RecorderConfig(out_dir=str(folder), split="none", chunk_size=4096)
+    rec = Recorder(cfg)  # type: ignore[arg-type]
+    seqs: dict[str, int] = {}
+
+    def feed(topic: m.Topic, msg: m.Message, t_ms: int) -> None:
+        seq = seqs[topic.suffix] = seqs.get(topic.suffix, -1) + 1
+        rec.feed(topic.suffix, msg.encode(seq, t_ms * MS, 0), time.time_ns())
+
+    starts = {start: (k, seed) for k, (seed, start, _, _) in enumerate(SESSION)}
+    stops = {stop: (k, seed, why) for k, (seed, _, stop, why) in enumerate(SESSION)
+             if stop is not None}  # fmt: skip
+    value = -1
+    for t in range(0, 1110, 10):
+        if t in starts:
+            k, value = starts[t]
+            feed(m.EPISODE, m.EpisodeEvent(event=0, task=b"insert_t", seed=value, episode=k), t)
+        feed(m.JOINTS, m.JointState(q=np.full(53, float(value))), t)
+        feed(m.BASE, m.BaseState(gravity=[0, 0, -1.0]), t)
+        feed(m.CAMERA_HEAD_LEFT, m.Image(rgb=np.full((32, 32, 3), value + 1, np.uint8)), t)
+        feed(m.CMD_BODY, m.BodyCommand(vel=[value, 0, 0], height=0.7), t)
+        feed(m.CMD_WRIST, m.WristCommand(quat=[[1, 0, 0, 0]] * 2), t)
+        feed(m.CMD_HAND, m.HandCommand(keypoints=np.full((2, 21, 3), value)), t)
+        if t in stops:
+            k, seed, why = stops[t]
+            feed(m.EPISODE, m.EpisodeEvent(event=1, task=b"insert_t", seed=seed, episode=k,
+                                           success=int(why == "done"), reason=why.encode()),
+                 t)  # fmt: skip
+            value = -1
+    rec.close()
+    (path,) = folder.glob("session_*.mcap")
+    return path
+
+
+def _seeds(eps: list[episodes_mod.Episode]) -> list[int]:
+    return [int(ep.meta["seed"]) for ep in eps]
+
+
+def test_a_session_file_is_cut_into_its_episodes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """One episode per start/stop window, each with its own frames and judged by its own
+    stop; the complete ones pass the default filter."""
+    path = _session(tmp_path / "rec")
+    assert json.loads(read_metadata(path)["recorder"]["config"])["split"] == "none"
+    assert [(w.start // MS, w.stop, w.info["seed"]) for w in episode_windows(path)] == [
+        (0, 300 * MS, 7), (400, None, 8), (600, 1000 * MS, 9)]  # fmt: skip
+    assert episode_windows(path)[1].end == 600 * MS - 1  # ends just before the next start
+    eps, errors = load_file_episodes(path, CFG)
+    assert not errors and _seeds(eps) == [7, 8, 9]
+    assert [ep.meta["part"] for ep in eps] == [0, 1, 2]
+    # 30 Hz ticks in [0, 300], [400, 600) and [600, 1000] ms
+    assert [len(ep) for ep in eps] == [10, 6, 13]
+    assert (eps[1].arrays["t_ns"] // MS).tolist() == [400, 435, 470, 500, 535, 570]
+    for ep in eps:  # each episode's frames only, none from another or from between them
+        seed = ep.meta["seed"]
+        assert ep.arrays["act_base"][:, 0].tolist() == [seed] * len(ep)
+        assert ep.arrays["proprio_body"][:, 0].tolist() == [seed] * len(ep)
+        assert ep.arrays["head_left"][:, 0, 0, 0].tolist() == [seed + 1] * len(ep)
+    assert _seeds([ep for ep in eps if wanted(ep, "complete")]) == [7, 9]
+    assert _seeds([ep for ep in eps if wanted(ep, "success")]) == [7]
+    assert eps[0].meta["reason"] == "done" and eps[2].meta["reason"] == "request"
+    # the cache: one folder per episode, read back without decoding, not mixed up
+    assert len({ep.folder for ep in eps}) == 3
+    monkeypatch.setattr(episodes_mod, "decode_episode", lambda *a, **k: pytest.fail("decoded"))
+    again, _ = load_file_episodes(path, CFG)
+    assert [ep.folder for ep in again] == [ep.folder for ep in eps]
+    assert [ep.meta for ep in again] == [ep.meta for ep in eps]
+    assert [ep.arrays["act_base"][0, 0] for ep in again] == [7, 8, 9]
+    first = load_episode(path, CFG)  # the first episode alone
+    assert first.folder == eps[0].folder and len(first) == 10
+
+
+def test_episode_windows_follow_the_events_in_file_order(tmp_path: Path) -> None:
+    """A stop before any start is no episode; a start with no stop ends just before the
+    next start, cut short; a second stop is ignored; each window is judged by its stop."""
+    path = tmp_path / "events.mcap"
+    events = ["done", "start", "done", "fallen", "start", "start", "shutdown", "start"]
+    with EpisodeWriter(path) as w:
+        for k, what in enumerate(events):
+            ev = m.EpisodeEvent(event=int(what != "start"), seed=k, reason=what.encode())
+            w.write(m.EPISODE, ev, k * MS)
+    windows = episode_windows(path)
+    assert [w[:3] for w in windows] == [
+        (1 * MS, 2 * MS, 2 * MS), (4 * MS, None, 5 * MS - 1), (5 * MS, 6 * MS, 6 * MS),
+        (7 * MS, None, None)]  # fmt: skip
+    assert [w.info["seed"] for w in windows] == [1, 4, 5, 7]
+    assert windows[0].info["reason"] == "done" and isinstance(windows[0], Window)
+    meta = read_metadata(path)
+    assert [is_complete(meta, w.info) for w in windows] == [True, False, False, False]
+    assert episode_events(path) == {**windows[0].info, "start_sim_ns": MS, "stop_sim_ns": 2 * MS}
+    # a window that cannot be an episode (here: no streams at all) is reported, not raised
+    eps, errors = load_file_episodes(path, CFG)
+    assert eps == [] and len(errors) == 4
+    assert str(errors[1]).startswith(f"episode 2 of 4: {path}: no messages on")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -15,8 +16,8 @@ from training.config import TrainConfig
 from training.dataset import ChunkDataset
 from training.episodes import Episode, load_episode
 from training.models import load_checkpoint
-from training.synthetic import tiny_model, write_synthetic_dataset
-from training.train import lr_factor, train, wanted
+from training.synthetic import tiny_model, write_synthetic_dataset, write_synthetic_episode
+from training.train import load_episodes, lr_factor, provenance, train, wanted
 
 
 @pytest.fixture(scope="module")
@@ -170,3 +171,27 @@ def test_episode_filter_without_metadata_reads_the_events(tmp_path: Path) -> Non
     assert [wanted(e, "complete") for e in cases] == [False, False, True, True]
     assert [wanted(e, "success") for e in cases] == [False, False, True, False]
     assert all(wanted(e, "all") for e in cases)
+
+
+def test_training_takes_every_complete_episode_of_a_session_file(tmp_path: Path) -> None:
+    """A session file (`htd record --split none`) of three episodes, one cut short, beside
+    a per-episode file: training takes the session's two complete episodes and the file."""
+    from tests.test_dataset_episodes import _session
+
+    data = tmp_path / "data"
+    _session(data / "session")
+    write_synthetic_episode(data / "per_episode.mcap", seed=3, seconds=0.5)
+    model = {"cameras": ("head_left",), "image_hw": (32, 32), "horizon": 3}
+    cfg = TrainConfig(preset="htd_no_touch_td", model=model, data=str(data),
+                      cache_dir=str(tmp_path / "cache"))  # fmt: skip
+    eps = load_episodes(cfg, rank=0)
+    assert [(Path(e.source).parent.name, e.meta["seed"], len(e)) for e in eps] == [
+        ("data", 3, 16), ("session", 7, 10), ("session", 9, 13)]  # fmt: skip
+    assert [e.meta.get("part") for e in eps] == [None, 0, 2]
+    files = provenance(eps[:2], eps[2:], 1)["files"]
+    assert ["part" in f for f in files] == [False, True, True]
+    assert [f["part"] for f in files[1:]] == [0, 2]
+    every = load_episodes(dataclasses.replace(cfg, episodes="all"), rank=0)
+    assert [e.meta["seed"] for e in every] == [3, 7, 8, 9]
+    success = load_episodes(dataclasses.replace(cfg, episodes="success"), rank=0)
+    assert [e.meta["seed"] for e in success] == [7]  # the synthetic episode fails

@@ -1,15 +1,20 @@
-"""Recorded episodes: one MCAP file per episode -> per-frame numpy arrays at the policy rate.
+"""Recorded episodes: MCAP files -> per-episode numpy arrays at the policy rate.
+
+A file holds one episode per start/stop window of its episode events (`episode_windows`):
+one for the recorder's per-episode files, one per episode for a session file
+(split = "none"); a file without episode events is one episode, the whole file.
 
 Resampling (DESIGN §2, §6): the frame times are the policy's own lockstep ticks, i.e. the
 physics steps (200 Hz, 5 ms) at or after each nominal time k / rate, over the span where
-every needed stream has a message (and inside the episode's start/stop events when the file
-has them). For each frame time and each stream, the newest message whose sim stamp
+every needed stream has a message (and inside the episode's window when the file has
+episode events). For each frame time and each stream, the newest message whose sim stamp
 (MCAP publish_time) is at or before it is used; on equal stamps the later-received one.
 
-Decoding a file is done once: the arrays are cached as uncompressed .npy files in
+Decoding an episode is done once: the arrays are cached as uncompressed .npy files in
 `cache_dir`, by default `.htd-cache/` beside the file (when that is not writable:
-$HTD_CACHE_DIR or ~/.cache/htd/episodes), keyed by the file's sha256 and the settings that
-change them (cache format, image size, cameras, rates); they are memory-mapped when read.
+$HTD_CACHE_DIR or ~/.cache/htd/episodes), keyed by the file's sha256, the settings that
+change them (cache format, image size, cameras, rates) and, in a file of several
+episodes, the episode's place in it; they are memory-mapped when read.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, NamedTuple
 
 import numpy as np
 from mcap.reader import make_reader
@@ -117,9 +122,15 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:
 
 
 def _iter(path: str | os.PathLike[str], wanted: set[str]) -> Iterable[tuple[str, int, bytes]]:
-    """(suffix, publish_time, data) of the wanted keys, in file order."""
+    """(suffix, publish_time, data) of the wanted keys, in file order. With the file's
+    summary (a file the recorder closed), the chunks without them are not read."""
     with open(path, "rb") as f:
-        for _, channel, msg in make_reader(f).iter_messages(log_time_order=False):
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        topics = None
+        if summary is not None:
+            topics = [c.topic for c in summary.channels.values() if suffix_of(c.topic) in wanted]
+        for _, channel, msg in reader.iter_messages(topics=topics, log_time_order=False):
             if channel.message_encoding != MESSAGE_ENCODING:
                 continue
             suffix = suffix_of(channel.topic)
@@ -127,22 +138,40 @@ def _iter(path: str | os.PathLike[str], wanted: set[str]) -> Iterable[tuple[str,
                 yield suffix, msg.publish_time, msg.data
 
 
-def _window(path: str | os.PathLike[str]) -> tuple[int | None, int | None, dict[str, Any]]:
-    """Start/stop sim times and info from the file's EpisodeEvent messages, if it has any:
-    the first start and the first stop after it (a session file that began mid-episode
-    holds that episode's stop before any start)."""
-    start = stop = None
+class Window(NamedTuple):
+    """One episode of a file by its events: the sim times [ns] of its start and of its stop
+    (None: no stop came), where its frames end (its stop, else just before the next start;
+    None: the end of the file), and the events' fields (`task`, `seed`, `episode` of the start;
+    `success`, `score`, `reason` of the stop)."""
+
+    start: int
+    stop: int | None
+    end: int | None
+    info: dict[str, Any]
+
+
+def episode_windows(path: str | os.PathLike[str]) -> list[Window]:
+    """The file's episodes by its EpisodeEvent messages, in file order: each start and the
+    first stop after it, before the next start. A stop with no start before it (a session
+    file that began mid-episode) is no episode; a start with no stop is one, cut short."""
+    windows: list[Window] = []
+    start: int | None = None
+    stop: int | None = None
     info: dict[str, Any] = {}
     for _, t, data in _iter(path, {m.EPISODE.suffix}):
         ev = decode_any(data)
         assert isinstance(ev, m.EpisodeEvent)
-        if int(ev.event) == 0 and start is None:
-            start = t
-            info.update(task=text(ev.task), seed=int(ev.seed), episode=int(ev.episode))
+        if int(ev.event) == 0:
+            if start is not None:
+                windows.append(Window(start, stop, t - 1 if stop is None else stop, info))
+            start, stop = t, None
+            info = dict(task=text(ev.task), seed=int(ev.seed), episode=int(ev.episode))
         elif int(ev.event) == 1 and stop is None and start is not None:
             stop = t
             info.update(success=bool(ev.success), score=float(ev.score), reason=text(ev.reason))
-    return start, stop, info
+    if start is not None:
+        windows.append(Window(start, stop, stop, info))
+    return windows
 
 
 #: stop reasons that cut an episode short: the sim's, for the episode it was in when it was
@@ -151,12 +180,14 @@ CUT_SHORT = ("shutdown",)
 
 
 def episode_events(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The file's episode as its events give it: `task`, `seed`, `episode` and
-    `start_sim_ns` of the first start, `success`, `score`, `reason` and `stop_sim_ns` of the
-    stop after it (each only if the file has that event)."""
-    start, stop, info = _window(path)
-    stamps = {"start_sim_ns": start, "stop_sim_ns": stop}
-    return info | {k: t for k, t in stamps.items() if t is not None}
+    """The file's first episode as its events give it (`episode_windows`): `task`, `seed`,
+    `episode` and `start_sim_ns` of the first start, `success`, `score`, `reason` and
+    `stop_sim_ns` of the stop after it (each only if the file has that event)."""
+    windows = episode_windows(path)
+    if not windows:
+        return {}
+    w = windows[0]
+    return w.info | {"start_sim_ns": w.start} | ({} if w.stop is None else {"stop_sim_ns": w.stop})
 
 
 def _split(metadata: Mapping[str, Mapping[str, str]]) -> str | None:
@@ -178,7 +209,8 @@ def judged_by_events(metadata: Mapping[str, Mapping[str, str]]) -> bool:
 def is_complete(metadata: Mapping[str, Mapping[str, str]], events: Mapping[str, Any]) -> bool:
     """Whether a recording holds a complete episode: the one rule of training's `episodes`
     filter and of `htd results`. `metadata`: the file's records (`read_metadata`);
-    `events`: its `episode_events`, read only where `judged_by_events(metadata)`.
+    `events`: the episode's events (`episode_events`, or a `Window`'s `info` for each
+    episode of a session file), read only where `judged_by_events(metadata)`.
 
     The recorder's `episode` record says so (`complete`); where the events judge, the
     recorder's own rule applies: a start and a stop is complete, and a start without a stop,
@@ -195,9 +227,14 @@ def is_complete(metadata: Mapping[str, Mapping[str, str]], events: Mapping[str, 
 
 
 def decode_episode(
-    path: str | os.PathLike[str], config: ModelConfig, rate_hz: float = 30.0
+    path: str | os.PathLike[str],
+    config: ModelConfig,
+    rate_hz: float = 30.0,
+    window: Window | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Resample one MCAP episode to `rate_hz`: (arrays by key with a leading frame axis, info).
+    """Resample one episode of an MCAP file to `rate_hz`: (arrays by key with a leading frame
+    axis, info). `window`: the episode, one of `episode_windows(path)`; None: the file's
+    first (the whole file if it has no episode events).
 
     Two passes over the file, so that only the selected messages are held (images resized
     as soon as they are read)."""
@@ -210,9 +247,12 @@ def decode_episode(
     if missing:
         raise ValueError(f"{path}: no messages on {missing}; an episode needs {sorted(required)}")
     streams = sorted(s for s in stamps if s in required or set(wanted) <= set(stamps))
-    start, stop, info = _window(path)
+    if window is None:
+        window = next(iter(episode_windows(path)), None)
+    start, end = (None, None) if window is None else (window.start, window.end)
+    info = {} if window is None else dict(window.info)
     t0 = max([min(stamps[s]) for s in streams] + ([start] if start is not None else []))
-    t1 = min([max(stamps[s]) for s in streams] + ([stop] if stop is not None else []))
+    t1 = min([max(stamps[s]) for s in streams] + ([end] if end is not None else []))
     times = tick_times_ns(t0, t1, rate_hz)
     if len(times) < 2:
         raise ValueError(f"{path}: fewer than 2 frames at {rate_hz} Hz in [{t0}, {t1}] ns")
@@ -279,23 +319,30 @@ def _write_cache(folder: Path, arrays: dict[str, np.ndarray], meta: dict[str, An
             raise
 
 
-def load_episode(
-    path: str | os.PathLike[str],
+def _load(
+    path: Path,
+    digest: str,
+    windows: list[Window],
+    part: int,
     config: ModelConfig,
-    rate_hz: float = 30.0,
-    cache_dir: str | os.PathLike[str] | None = None,
+    rate_hz: float,
+    cache_dir: str | os.PathLike[str] | None,
 ) -> Episode:
-    """The episode of one MCAP file, decoded once and cached."""
-    path = Path(path)
-    digest = sha256_file(path)
+    """Episode `part` of the file at `path` (sha256 `digest`, episodes `windows`), decoded
+    once and cached. A file of one episode keeps the folder name it has always had; in a
+    file of several, each episode's folder and meta carry its `part`."""
+    several = len(windows) > 1
     root = Path(cache_dir) if cache_dir is not None else path.parent / ".htd-cache"
-    folder = root / f"{path.stem}-{cache_key(digest, config, rate_hz)}"
+    name = f"{path.stem}-{cache_key(digest, config, rate_hz)}" + (f"-ep{part}" if several else "")
+    folder = root / name
     if not (folder / "meta.json").exists():
-        arrays, info = decode_episode(path, config, rate_hz)
+        window = windows[part] if windows else None
+        arrays, info = decode_episode(path, config, rate_hz, window)
         meta = {
             "source": str(path),
             "sha256": digest,
             "metadata": read_metadata(path),
+            **({"part": part} if several else {}),
             **info,
         }
         try:
@@ -309,6 +356,41 @@ def load_episode(
         log.info("decoded %s: %d frames -> %s", path.name, info["frames"], folder)
     meta = json.loads((folder / "meta.json").read_text())
     return Episode(str(path), digest, folder, meta)
+
+
+def load_episode(
+    path: str | os.PathLike[str],
+    config: ModelConfig,
+    rate_hz: float = 30.0,
+    cache_dir: str | os.PathLike[str] | None = None,
+) -> Episode:
+    """The first episode of one MCAP file (the whole file if it has no episode events),
+    decoded once and cached."""
+    path = Path(path)
+    return _load(path, sha256_file(path), episode_windows(path), 0, config, rate_hz, cache_dir)
+
+
+def load_file_episodes(
+    path: str | os.PathLike[str],
+    config: ModelConfig,
+    rate_hz: float = 30.0,
+    cache_dir: str | os.PathLike[str] | None = None,
+) -> tuple[list[Episode], list[ValueError]]:
+    """Every episode of one MCAP file, in file order (one per `episode_windows`; the whole
+    file if it has no episode events), each decoded once and cached; and why each episode
+    that cannot be one (e.g. no commands in it, under 2 frames) was left out."""
+    path = Path(path)
+    digest, windows = sha256_file(path), episode_windows(path)
+    episodes: list[Episode] = []
+    errors: list[ValueError] = []
+    for part in range(max(1, len(windows))):
+        try:
+            episodes.append(_load(path, digest, windows, part, config, rate_hz, cache_dir))
+        except ValueError as e:
+            if len(windows) > 1:  # name the episode
+                e = ValueError(f"episode {part + 1} of {len(windows)}: {e}")
+            errors.append(e)
+    return episodes, errors
 
 
 def find_episodes(data: str | os.PathLike[str] | Sequence[str]) -> list[Path]:

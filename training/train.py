@@ -32,7 +32,7 @@ from training.models import HTD, build_model
 
 from .config import TrainConfig
 from .dataset import ChunkDataset, StepSampler, episode_stats, split_episodes
-from .episodes import Episode, find_episodes, is_complete, judged_by_events, load_episode
+from .episodes import Episode, find_episodes, is_complete, judged_by_events, load_file_episodes
 from .processor import model_spec
 from .run_state import load_run_checkpoint, resolve_resume, save_run_checkpoint
 
@@ -71,7 +71,8 @@ def make_optimizer(model: HTD, cfg: TrainConfig) -> torch.optim.AdamW:
 def wanted(ep: Episode, which: str) -> bool:
     """Whether an episode passes the `episodes` filter, by `episodes.is_complete` (the rule
     `htd results` counts by too): the recorder's `episode` record, else (a recorder killed
-    before it closed the file, or a session file) the file's episode events."""
+    before it closed the file, or a session file) the episode's own events, i.e. for each
+    episode of a session file its start and the stop after it."""
     meta = ep.meta.get("metadata", {})
     complete = is_complete(meta, ep.meta)  # ep.meta holds the episode events' fields
     record = {} if judged_by_events(meta) else meta["episode"]
@@ -80,15 +81,16 @@ def wanted(ep: Episode, which: str) -> bool:
 
 
 def _load_all(files: list[Path], cfg: TrainConfig, rank: int) -> list[Episode]:
-    """Decode each file; one that cannot be an episode (e.g. the stub a shutdown leaves,
-    with no commands in it) is skipped with one log line, never the whole run."""
+    """Decode every episode of each file (a session file holds several); one that cannot
+    be an episode (e.g. the stub a shutdown leaves, with no commands in it) is skipped with
+    one log line, never the whole run."""
     mcfg = cfg.model_config()
     out = []
     for f in files:
-        try:
-            out.append(load_episode(f, mcfg, cfg.rate_hz, cfg.cache_dir))
-        except ValueError as e:
-            if rank == 0:
+        episodes, errors = load_file_episodes(f, mcfg, cfg.rate_hz, cfg.cache_dir)
+        out += episodes
+        if rank == 0:
+            for e in errors:
                 log.warning("skipping %s: %s", f, e)
     return out
 
@@ -104,7 +106,7 @@ def load_episodes(cfg: TrainConfig, rank: int) -> list[Episode]:
         episodes = _load_all(files, cfg, rank)
     kept = [ep for ep in episodes if wanted(ep, cfg.episodes)]
     if len(kept) < len(episodes) and rank == 0:
-        log.info("episodes=%s: kept %d of %d files", cfg.episodes, len(kept), len(episodes))
+        log.info("episodes=%s: kept %d of %d episodes", cfg.episodes, len(kept), len(episodes))
     if not kept:
         raise ValueError(f"no episodes under {cfg.data} pass episodes={cfg.episodes!r}")
     return kept
@@ -129,8 +131,9 @@ def git_commit() -> str | None:
 
 
 def provenance(train: list[Episode], val: list[Episode], world: int) -> dict[str, Any]:
-    files = [
+    files = [  # "part": the episode's place in a file of several (a session file)
         {"path": e.source, "sha256": e.sha256, "frames": len(e), "split": split}
+        | ({"part": e.meta["part"]} if "part" in e.meta else {})
         for split, eps in (("train", train), ("val", val))
         for e in eps
     ]
