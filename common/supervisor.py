@@ -10,6 +10,7 @@ supervisor leaves no orphans.
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import json
 import logging
 import signal
@@ -94,11 +95,36 @@ def load_profile(name_or_path: str, overrides: list[str] | None = None) -> Profi
         if not path.exists():
             avail = sorted(p.stem for p in path.parent.glob("*.toml"))
             raise ConfigError(f"no profile {name_or_path!r}; valid: {', '.join(avail)}")
-    data = merge(load_toml(path), parse_overrides(overrides or []))
+    data = _override(load_toml(path), parse_overrides(overrides or []))
     data.setdefault("name", path.stem)
     profile = from_dict(Profile, data)
     check_service_configs(profile)
     return profile
+
+
+def _override(data: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """Apply `--set` overrides to a profile file's data: `SERVICE.KEY=VALUE` (the first part
+    names one of its services) goes into that service's config (merged, so nested tables
+    keep their other keys), anything else to the profile itself (`bus.*`, `clock`...)."""
+    services = [dict(s) for s in data.get("service", []) if isinstance(s, dict)]
+    names = {str(s.get("name")) for s in services}
+    top = {k: v for k, v in over.items() if k not in names}
+    if not services:
+        return merge(data, top)
+    for s in services:
+        name = str(s.get("name"))
+        cfg = over.get(name)
+        if cfg is not None:
+            if not isinstance(cfg, dict):
+                raise ConfigError(f"--set {name}: expected {name}.KEY=VALUE")
+            s["config"] = merge(s.get("config", {}), cfg)
+    fields = {f.name for f in dataclasses.fields(Profile)}
+    for k in top:
+        if k not in fields:
+            keys, svcs = ", ".join(sorted(fields)), ", ".join(sorted(names))
+            raise ConfigError(f"--set {k}...: neither a profile key ({keys}) nor a service "
+                              f"of this profile ({svcs})")  # fmt: skip
+    return merge({**data, "service": services}, top)
 
 
 def check_service_configs(profile: Profile) -> None:

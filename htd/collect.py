@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from common.bus import ZenohBus
-from common.config import ConfigError, parse_overrides
+from common.config import ConfigError, merge, parse_overrides
 from common.messages import EPISODE, EpisodeEvent
 from common.supervisor import Profile, Supervisor, check_service_configs, load_profile
 from common.wire import text
@@ -38,7 +38,8 @@ def _with_overrides(profile: Profile, over: dict[str, dict[str, Any]]) -> Profil
         if name not in specs:
             raise ConfigError(f"--set {name}.*: no service {name!r}; valid: {', '.join(specs)}")
     services = tuple(
-        dataclasses.replace(s, config={**s.config, **over.get(s.name, {})}) for s in profile.service
+        dataclasses.replace(s, config=merge(s.config, over.get(s.name, {})))
+        for s in profile.service
     )
     return dataclasses.replace(profile, service=services)
 

@@ -205,3 +205,31 @@ def test_anchors_follow_flat_feet_that_slipped(
     assert lbc.yaw0 == pytest.approx(expect, abs=0.01)
     left = rot_z(0.1) @ left0 if follows else left0
     assert np.allclose(lbc.anchors[0][0][:2], left[:2], atol=0.005)
+
+
+def _waist_lag(sim: Physics, lm: LBCModel, lead: bool) -> np.ndarray:
+    """Mean |q_ref - q| of the waist joints (yaw, roll, pitch) over a 0.7 s torso move."""
+    sim.reset(0)
+    lbc = ModelBasedLBC(replace(ModelBackendConfig(), lead_velocity=lead), lm=lm)
+    lbc.reset(Proprio.from_sim(sim.state()))
+    waist = lm.body_qpos[12:15]
+    lag = []
+    for k in range(60):
+        cmd = NEUTRAL if k < 25 else NEUTRAL._replace(yaw=1.2, pitch=0.4)
+        p = Proprio.from_sim(sim.state())
+        sim.set_targets(lower=lbc.act(cmd, p))
+        if k >= 25:
+            lag.append(np.abs(lbc.q_ref[waist] - p.q[12:15]))
+        for _ in range(4):
+            sim.step()
+    return np.mean(lag, axis=0)
+
+
+def test_leading_the_target_by_the_damping_cuts_the_tracking_lag(
+    sim: Physics, lm: LBCModel
+) -> None:
+    """The sim's PD damps the reference's own motion (-kd dq); `lead_velocity` adds
+    kd / kp * dq_ref to the target, so the waist lags its reference less while it moves."""
+    without, with_lead = _waist_lag(sim, lm, False), _waist_lag(sim, lm, True)
+    assert without[0] > 0.04  # the yaw move lags by several centiradians without it
+    assert np.all(with_lead < 0.8 * without), (with_lead, without)

@@ -107,6 +107,21 @@ def test_config_is_checked() -> None:
         LBCConfig(runtime="trt")  # type: ignore[arg-type]
 
 
+def test_model_backend_gains_come_from_the_service_config() -> None:
+    """`lbc.model.*` (a profile table or `--set lbc.model.yaw_rate=1.5`) reaches the backend;
+    a wrong key or value names it."""
+    from common.config import from_dict, parse_overrides
+    from services.lbc.service import make_backend
+
+    cfg = from_dict(LBCConfig, parse_overrides(["model.yaw_rate=1.5", "model.lead_velocity=false"]))
+    backend, _ = make_backend(cfg)
+    assert backend.cfg.yaw_rate == 1.5 and not backend.cfg.lead_velocity  # type: ignore[attr-defined]
+    with pytest.raises(ConfigError, match="unknown key model.yaw_rat; valid keys: angle_acc"):
+        from_dict(LBCConfig, {"model": {"yaw_rat": 1.0}})
+    with pytest.raises(ConfigError, match="model: ModelBackendConfig.yaw_rate: 0.0; must be > 0"):
+        from_dict(LBCConfig, {"model": {"yaw_rate": 0.0}})
+
+
 def test_model_backend_closed_loop_stays_up(sim: Physics) -> None:
     sim.reset(0)
     rig = Rig(sim)

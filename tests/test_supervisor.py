@@ -99,3 +99,18 @@ def test_profile_mistakes_are_config_errors(tmp_path) -> None:
     path.write_text('[[service]]\nname = "a"\nkind = "talker"\n[service.config]\nratehz = 1\n')
     with pytest.raises(ConfigError, match=r"unknown key service\.a\.config\.ratehz"):
         load_profile(str(path))
+
+
+def test_set_overrides_reach_a_service_config_or_the_profile() -> None:
+    """`htd up PROFILE --set SERVICE.KEY=VALUE` goes into that service's config, merged into
+    its nested tables; other keys set the profile itself; a name that is neither is named."""
+    p = load_profile("lbc-lockstep", ["lbc.model.yaw_rate=1.5", "lbc.backend=model",
+                                      'bus.rendezvous="tcp/127.0.0.1:7999"'])  # fmt: skip
+    lbc = next(s for s in p.service if s.name == "lbc")
+    assert lbc.config == {"cmd_sync_hz": 50.0, "backend": "model", "model": {"yaw_rate": 1.5}}
+    assert p.bus.rendezvous == "tcp/127.0.0.1:7999"
+    with pytest.raises(ConfigError, match="unknown key service.lbc.config.model.yaw_rat"):
+        load_profile("lbc-lockstep", ["lbc.model.yaw_rat=1.5"])
+    with pytest.raises(ConfigError, match=r"--set foo...: neither a profile key .* nor a "
+                       r"service of this profile \(exercise, lbc, sim\)"):  # fmt: skip
+        load_profile("lbc-lockstep", ["foo.x=1"])

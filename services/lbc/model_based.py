@@ -13,7 +13,9 @@ Each 50 Hz tick:
    clipped to the support polygon; it is split between the feet (closer foot carries more).
 3. Feed-forward: the joint torques that hold `q_ref` against gravity with those foot forces,
    tau = g(q_ref) - sum_i J_i(p_i)^T f_i, become position offsets tau / kp, because the sim
-   tracks targets with a PD of stiffness kp (DESIGN §4b). Target = q_ref + tau / kp.
+   tracks targets with a PD of stiffness kp (DESIGN §4b). Target = q_ref + tau / kp, plus
+   kd / kp * dq_ref (`lead_velocity`), which cancels the PD's damping of the reference's
+   own motion.
 4. A slow integrator on the measured torso roll/pitch/yaw and height removes the remaining
    steady-state error (PD sag the model does not predict).
 5. The foot anchors (the IK's foot targets, the support polygon, the COM target and the
@@ -30,8 +32,6 @@ Velocity commands are ignored and counted (`velocity_ignored`): this backend doe
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import mink
 import mujoco
 import numpy as np
@@ -42,71 +42,12 @@ from .backend import Proprio
 from .commands import Command
 from .kinematics import LBCModel, build_lbc_model, foot_pose, set_state
 from .metrics import heading, mat_from_xyz, quat_to_mat, rot_z, torso_rpy
+from .model_config import ModelBackendConfig
 
 GRAVITY = 9.81
 _LOWER_KP = np.array(robot.BODY_KP[robot.LOWER])
+_LOWER_KD = np.array(robot.BODY_KD[robot.LOWER])
 _LOWER_EFFORT = np.array(robot.BODY_EFFORT_LIMIT[robot.LOWER])
-
-
-@dataclass(frozen=True)
-class ModelBackendConfig:
-    """Gains of the model backend. Costs are mink task weights; rates in [unit/s]."""
-
-    dt: float = 0.02  # control period [s]
-    foot_cost: float = 50.0
-    torso_cost: float = 5.0
-    height_cost: float = 20.0
-    com_cost: float = 50.0
-    heading_cost: float = 10.0
-    pelvis_upright_cost: float = 0.5
-    posture_cost: float = 0.02
-    waist_posture_cost: float = 0.02
-    max_joint_vel: float = 3.0  # IK joint speed limit [rad/s]
-    height_rate: float = 0.4  # command rate limits [m/s], [rad/s]
-    angle_rate: float = 1.5  # roll, pitch
-    yaw_rate: float = 3.0
-    # acceleration limits of the command filter [m/s^2], [rad/s^2]; 0: rate limit only.
-    # Yaw: a 3 rad/s trapezoid (E_yaw -20 %; with the anchors following the feet it costs
-    # no falls, without them it did: docs/lbc.md)
-    height_acc: float = 0.0
-    angle_acc: float = 0.0
-    yaw_acc: float = 15.0
-    dcm_gain: float = 1.5  # k in p = c_ref + (1 + k)(xi - c_ref)
-    cop_margin: float = 0.015  # support polygon shrink [m]
-    com_offset_x: float = 0.0  # COM target ahead of the sole midpoint [m]
-    ki_angle: float = 2.0  # integrator gains [1/s]
-    ki_height: float = 2.0
-    i_angle_max: float = 0.15  # [rad]
-    i_height_max: float = 0.05  # [m]
-    feedforward: bool = True
-    pelvis_frame: bool = True  # torso command relative to the pelvis heading (else the feet's)
-    # foot anchors follow the measured feet (a flat foot on the floor) with this time
-    # constant [s], so that a foot that slipped is not pulled back; 0: anchored at reset
-    reanchor_s: float = 2.0
-    reanchor_tilt: float = 0.05  # a foot tilted more than this [rad] is not followed
-    reanchor_z: float = 0.01  # nor one whose sole is higher than this [m]
-    # command governor: between heights govern_h [m], |roll| <= govern_roll and
-    # pitch >= govern_pitch [rad] grow linearly from the first value to the second
-    govern_h: tuple[float, float] = (0.35, 0.6)
-    govern_roll: tuple[float, float] = (0.3, 0.7)
-    govern_pitch: tuple[float, float] = (0.15, -0.52)
-
-    def __post_init__(self) -> None:
-        if self.dt <= 0 or self.max_joint_vel <= 0:
-            raise ValueError("ModelBackendConfig: dt and max_joint_vel must be > 0")
-        for key in ("height_rate", "angle_rate", "yaw_rate"):
-            if not getattr(self, key) > 0:
-                raise ValueError(f"ModelBackendConfig.{key}: {getattr(self, key)}; must be > 0")
-        for key in ("height_acc", "angle_acc", "yaw_acc"):
-            if not getattr(self, key) >= 0:
-                raise ValueError(f"ModelBackendConfig.{key}: {getattr(self, key)}; must be >= 0 "
-                                 "(0: no acceleration limit)")  # fmt: skip
-        if not (self.reanchor_tilt > 0 and self.reanchor_z > 0):
-            raise ValueError(f"ModelBackendConfig.reanchor_tilt, reanchor_z: {self.reanchor_tilt}, "
-                             f"{self.reanchor_z}; must be > 0")  # fmt: skip
-        if not self.reanchor_s >= 0:
-            raise ValueError(f"ModelBackendConfig.reanchor_s: {self.reanchor_s}; must be >= 0 "
-                             "(0: the feet stay anchored where they were at reset)")  # fmt: skip
 
 
 def filter_command(x: np.ndarray, v: np.ndarray, target: np.ndarray, v_max: np.ndarray,
@@ -242,6 +183,7 @@ class ModelBasedLBC:
         self.i_h = 0.0
         self.i_rot = np.zeros(3)
         self.last = np.array(self.q_ref[lm.body_qpos[robot.LOWER]])
+        self.v_ref = np.zeros(m.nv)  # the reference's velocity over the last tick
         del m
 
     def act(self, cmd: Command, p: Proprio) -> np.ndarray:
@@ -257,6 +199,8 @@ class ModelBasedLBC:
         tau = self._feedforward() if self.cfg.feedforward else np.zeros(robot.N_LOWER)
         assert self.q_ref is not None
         q_lower = self.q_ref[self.lm.body_qpos[robot.LOWER]]
+        if self.cfg.lead_velocity:
+            tau = tau + _LOWER_KD * self.v_ref[self.lm.body_dof[robot.LOWER]]
         target = q_lower + np.clip(tau, -_LOWER_EFFORT, _LOWER_EFFORT) / _LOWER_KP
         self.last = target
         return target
@@ -385,7 +329,9 @@ class ModelBasedLBC:
                               limits=self.limits, constraints=self.constraints)  # fmt: skip
         except mink.NoSolutionFound:
             self.ik_failures += 1  # hold the reference of the last tick
+            self.v_ref[:] = 0.0
             return
+        self.v_ref = v
         self.conf.integrate_inplace(v, c.dt)
         self.q_ref = self.conf.q.copy()
 

@@ -13,7 +13,7 @@ Rules (DESIGN §2, §4b, §5):
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -26,6 +26,7 @@ from common.service import Service, ServiceConfig, Tick
 from .backend import Backend, Proprio
 from .commands import NEUTRAL, Command, CommandCounters, clamp_command, from_body_command
 from .metrics import torso_height
+from .model_config import ModelBackendConfig
 
 log = logging.getLogger("htd.lbc")
 
@@ -40,6 +41,8 @@ class LBCConfig(ServiceConfig):
     cmd_sync_hz: in lockstep, the rate of the commander's ticks to wait for (its command of
     the same step, so a run repeats exactly); None takes the newest command there is.
     state_hz: rate the sim publishes state at (lockstep sync of the state inputs).
+    model: the model backend's gains and command shaping (`ModelBackendConfig`, e.g.
+    `--set lbc.model.yaw_rate=1.5`); also used when an rl checkpoint is refused.
     """
 
     rate_hz: float = 50.0
@@ -50,6 +53,7 @@ class LBCConfig(ServiceConfig):
     cmd_sync_hz: float | None = None
     state_deadline_s: float = 0.05
     state_hz: float = 50.0
+    model: ModelBackendConfig = field(default_factory=ModelBackendConfig)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -74,8 +78,8 @@ def make_backend(cfg: LBCConfig) -> tuple[Backend, str]:
             return RLBackend(cfg.checkpoint, runtime=cfg.runtime), ""
         except (ValueError, OSError, ImportError) as e:
             log.error("lbc: rl checkpoint refused, running the model backend: %s", e)
-            return ModelBasedLBC(), str(e)
-    return ModelBasedLBC(), ""
+            return ModelBasedLBC(cfg.model), str(e)
+    return ModelBasedLBC(cfg.model), ""
 
 
 class LBCService(Service[LBCConfig]):
