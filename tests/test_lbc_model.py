@@ -233,3 +233,17 @@ def test_leading_the_target_by_the_damping_cuts_the_tracking_lag(
     without, with_lead = _waist_lag(sim, lm, False), _waist_lag(sim, lm, True)
     assert without[0] > 0.04  # the yaw move lags by several centiradians without it
     assert np.all(with_lead < 0.8 * without), (with_lead, without)
+
+
+def test_the_bench_takes_model_backend_settings(lm: LBCModel) -> None:
+    """`python -m services.lbc.bench --model KEY=VALUE` sets the model backend's config (and
+    the JSON says so); a wrong key is refused naming the valid ones."""
+    from common.config import ConfigError
+    from services.lbc.bench import make_backend, run_bench
+
+    backend = make_backend("model", "", lm, {"yaw_rate": 1.5, "lead_velocity": False})
+    assert backend.cfg.yaw_rate == 1.5 and not backend.cfg.lead_velocity  # type: ignore[attr-defined]
+    r = run_bench(envs=1, steps=30, workers=1, velocity="zero", model={"yaw_rate": 1.5})
+    assert r["model"] == {"yaw_rate": 1.5} and r["falls"] == 0 and r["steps"] == 30
+    with pytest.raises(ConfigError, match="unknown key --model yaw_rat; valid keys: angle_acc"):
+        run_bench(envs=1, steps=1, workers=1, model={"yaw_rat": 1.5})

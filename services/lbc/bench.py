@@ -23,6 +23,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from common import robot
+from common.config import ConfigError, parse_overrides
 
 from .backend import Backend, Proprio
 from .commands import HIGH, LOW, Command, sample_command
@@ -40,6 +41,7 @@ class BenchArgs(NamedTuple):
     seed: int
     velocity: str  # "sample" or "zero"
     arm_fraction: float
+    model: dict[str, Any] = {}  # ModelBackendConfig overrides (model backend only)
 
 
 class ArmMotion:
@@ -66,14 +68,26 @@ class ArmMotion:
         return self.a + (self.b - self.a) * (10 * s**3 - 15 * s**4 + 6 * s**5)
 
 
-def make_backend(name: str, checkpoint: str, lm: Any) -> Backend:
+def make_backend(
+    name: str, checkpoint: str, lm: Any, model: dict[str, Any] | None = None
+) -> Backend:
+    """The backend under test; `model`: ModelBackendConfig overrides (`--model KEY=VALUE`)."""
     if name == "rl":
         from .rl import RLBackend
 
         return RLBackend(checkpoint)
     from .model_based import ModelBasedLBC
 
-    return ModelBasedLBC(lm=lm)
+    return ModelBasedLBC(model_config(model or {}), lm=lm)
+
+
+def model_config(over: dict[str, Any]) -> Any:
+    """ModelBackendConfig with `over` applied; a wrong key or value raises ConfigError."""
+    from common.config import from_dict
+
+    from .model_config import ModelBackendConfig
+
+    return from_dict(ModelBackendConfig, over, prefix="--model ")
 
 
 def _draw_command(rng: np.random.Generator, velocity: str) -> Command:
@@ -110,7 +124,7 @@ def _run_envs(args: BenchArgs) -> dict[str, Any]:
         rng = np.random.default_rng([args.seed, env])
         sim = free_base_sim()
         sim.reset(int(rng.integers(1 << 31)))
-        lbc = make_backend(args.backend, args.checkpoint, lm)
+        lbc = make_backend(args.backend, args.checkpoint, lm, args.model)
         arms = ArmMotion(rng, sim.index.body_ctrl_range[robot.UPPER], args.arm_fraction)
         lbc.reset(Proprio.from_sim(sim.state()))
         cmd = _draw_command(rng, args.velocity)
@@ -151,6 +165,7 @@ def run_bench(
     checkpoint: str = "",
     velocity: str = "sample",
     arm_fraction: float = 0.25,
+    model: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Run the benchmark; returns the metrics (means over steps and robots) and counts.
 
@@ -162,8 +177,10 @@ def run_bench(
     resample = max(1, round(resample_s * 50))
     ids = list(range(envs))
     chunks = [tuple(ids[i::workers]) for i in range(min(workers, envs))]
-    jobs = [BenchArgs(backend, checkpoint, c, steps, resample, seed, velocity, arm_fraction)
-            for c in chunks]  # fmt: skip
+    model = dict(model or {})
+    model_config(model)  # a mistake stops here, not in every worker
+    jobs = [BenchArgs(backend, checkpoint, c, steps, resample, seed, velocity, arm_fraction,
+                      model) for c in chunks]  # fmt: skip
     t0 = time.perf_counter()
     if len(jobs) == 1:
         results = [_run_envs(jobs[0])]
@@ -186,6 +203,8 @@ def run_bench(
     out["settled"] = {k: round(v, 4) for k, v in settled.mean().items()}
     out["velocity"] = velocity
     out["resample_s"] = resample_s
+    if model:
+        out["model"] = model
     out["control_ms"] = round(1e3 * sum(r["t_ctrl"] for r in results) / max(1, n_ctrl), 3)
     out["wall_s"] = round(time.perf_counter() - t0, 1)
     assert set(METRICS) <= set(out)
@@ -208,6 +227,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--velocity", choices=("sample", "zero"), default="sample")
     ap.add_argument("--arm-fraction", type=float, default=0.25)
+    ap.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
+                    help="a model backend setting (ModelBackendConfig), e.g. yaw_rate=1.5; "
+                    "repeatable (as `htd up ... --set lbc.model.KEY=VALUE`)")  # fmt: skip
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--ranges", action="store_true", help="add the stable-range sweep")
     ap.add_argument("--range-step-h", type=float, default=0.025, help="[m]")
@@ -225,15 +247,21 @@ def main(argv: list[str] | None = None) -> int:
     if not 0.02 <= a.range_window_s <= a.range_hold_s:
         ap.error(f"--range-window-s: {a.range_window_s}; must be in [0.02, --range-hold-s "
                  f"= {a.range_hold_s}] (one 50 Hz tick at least)")  # fmt: skip
+    try:
+        model = parse_overrides(a.model)
+        model_config(model)
+    except ConfigError as e:
+        ap.error(str(e))
     res = run_bench(a.backend, a.envs, a.steps, a.resample_s, a.seed, a.workers, a.checkpoint,
-                    a.velocity, a.arm_fraction)  # fmt: skip
+                    a.velocity, a.arm_fraction, model)  # fmt: skip
     if a.ranges:
         from .ranges import sweep_ranges
 
         res |= sweep_ranges(a.backend, a.checkpoint, a.workers, a.arm_fraction, a.seed,
                             step_h=a.range_step_h, step_angle=a.range_step_angle,
                             hold_s=a.range_hold_s, window_s=a.range_window_s,
-                            tol_h=a.range_tol_h, tol_angle=a.range_tol_angle)  # fmt: skip
+                            tol_h=a.range_tol_h, tol_angle=a.range_tol_angle,
+                            model=model)  # fmt: skip
     if a.json:
         print(json.dumps(res))
     else:

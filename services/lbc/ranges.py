@@ -67,6 +67,7 @@ class SweepArgs(NamedTuple):
     tol: float
     arm_fraction: float
     seed: int
+    model: dict[str, Any] = {}  # ModelBackendConfig overrides (bench `--model`)
 
 
 def hold_values(nominal: float, limit: float, step: float) -> list[float]:
@@ -112,7 +113,7 @@ def _sweep_one(a: SweepArgs) -> list[Hold]:
     rng = np.random.default_rng([a.seed, *map(ord, a.dim), int(a.limit > nominal)])
     sim = free_base_sim()
     sim.reset(int(rng.integers(1 << 31)))
-    lbc = make_backend(a.backend, a.checkpoint, lbc_model(a.backend))
+    lbc = make_backend(a.backend, a.checkpoint, lbc_model(a.backend), a.model)
     arms = ArmMotion(rng, sim.index.body_ctrl_range[robot.UPPER], a.arm_fraction)
     lbc.reset(Proprio.from_sim(sim.state()))
     ticks, window = round(a.hold_s * 50), max(1, round(a.window_s * 50))
@@ -161,8 +162,10 @@ def sweep_ranges(
     tol_h: float = 0.03,
     tol_angle: float = 0.1,
     limits: dict[str, tuple[float, float]] | None = None,
+    model: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The stable range of each dimension in `dims` (see the module docstring).
+    """The stable range of each dimension in `dims` (see the module docstring); `model`:
+    ModelBackendConfig overrides for the model backend.
 
     Returns {"ranges": {dim: [lo, hi]}, "ranges_detail": {"<dim>_lo"|"<dim>_hi": {"bound",
     "reached" (measured at the bound), "stop" (the failing value, None if the limit
@@ -183,7 +186,8 @@ def sweep_ranges(
     if not 0 < window_s <= hold_s:
         raise ValueError(f"window_s {window_s} must be in (0, hold_s = {hold_s}]")
     jobs = [SweepArgs(backend, checkpoint, d, lim[d][i], step_h if d == "h" else step_angle,
-                      hold_s, window_s, tol_h if d == "h" else tol_angle, arm_fraction, seed)
+                      hold_s, window_s, tol_h if d == "h" else tol_angle, arm_fraction, seed,
+                      dict(model or {}))
             for d in dims for i in (0, 1)]  # fmt: skip
     t0 = time.perf_counter()
     results = _run_sweeps(jobs, workers)
