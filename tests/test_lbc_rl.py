@@ -207,6 +207,16 @@ def test_weights_digest_is_stable_and_changes_with_any_weight(tmp_path: Path) ->
         assert weights_digest(changed) != digest
 
 
+def _refused_then_torch(d: Path, why: str, warning: str, caplog: pytest.LogCaptureFixture) -> None:
+    """policy.onnx in `d` is refused under runtime "onnx" (`why`, a regex) and skipped, with
+    `warning` logged, under "auto", which runs the checkpoint in torch."""
+    with pytest.raises(CheckpointError, match=rf"runtime 'onnx': {why}"):
+        RLBackend(d, runtime="onnx")
+    with caplog.at_level("WARNING", logger="services.lbc.rl"):
+        assert RLBackend(d).runtime == "torch"
+    assert warning in caplog.text
+
+
 def test_onnx_exported_from_other_weights_is_refused_however_close(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
@@ -217,11 +227,7 @@ def test_onnx_exported_from_other_weights_is_refused_however_close(
     save_student(d, nudged, [32, 32])  # re-saved weights, the old policy.onnx left behind
     assert onnx_mismatch(onnx_session(d), nudged) < ONNX_TOL  # the numeric check would pass
     why = r"policy.onnx does not match model.safetensors \(exported from other weights: "
-    with pytest.raises(CheckpointError, match=rf"runtime 'onnx': {why}htd_weights_sha256 "):
-        RLBackend(d, runtime="onnx")
-    with caplog.at_level("WARNING", logger="services.lbc.rl"):
-        assert RLBackend(d).runtime == "torch"  # auto: the weights, in torch
-    assert "exported from other weights" in caplog.text
+    _refused_then_torch(d, rf"{why}htd_weights_sha256 ", "exported from other weights", caplog)
 
 
 def test_onnx_without_the_digest_is_held_to_the_numeric_check(tmp_path: Path) -> None:
@@ -323,11 +329,7 @@ def test_onnx_exported_with_another_config_is_refused_or_skipped(
     if edit is not _relu:  # outside the graph or within tolerances: the numbers agree
         assert onnx_mismatch(onnx_session(d), policy) < ONNX_TOL
     why = r"policy.onnx does not match config.json \(exported with another config: "
-    with pytest.raises(CheckpointError, match=rf"runtime 'onnx': {why}htd_model_sha256 "):
-        RLBackend(d, runtime="onnx")
-    with caplog.at_level("WARNING", logger="services.lbc.rl"):
-        assert RLBackend(d).runtime == "torch"  # auto: the checkpoint, in torch
-    assert "exported with another config" in caplog.text
+    _refused_then_torch(d, rf"{why}htd_model_sha256 ", "exported with another config", caplog)
     assert (d / "model.safetensors").read_bytes() == weights
 
 
