@@ -7,8 +7,9 @@ evaluation per seed):
 
 1. collect: `htd collect` until OUT/recordings holds `--demos` complete episodes (by
    training's rule, `training.episodes.is_complete`: the recorder's `complete` flag, else
-   the file's episode events; a file cut short does not count, and its seed is collected
-   again): the seeds from `--collect-seed` on that no complete episode has, in one run;
+   the episode events, for each episode of a session file; an episode cut short does not
+   count, and its seed is collected again): the seeds from `--collect-seed` on that no
+   complete episode has, in one run;
 2. train: `htd train --preset P` for every preset on the successful episodes, resumed
    from OUT/runs/P/latest until it reaches `--steps`;
 3. eval: `htd eval` of each OUT/runs/P/latest on the same held-out seeds (evaluation
@@ -106,30 +107,41 @@ def episode_files(rec: Path) -> list[Path]:
     return sorted(p for p in rec.rglob("*.mcap") if not p.name.endswith(".foxglove.mcap"))
 
 
-def complete_episodes(rec: Path) -> list[dict[str, str]]:
-    """The episode of each file under `rec` that holds a complete one, by the rule training
-    uses (`training.episodes.is_complete`): the recorder's `episode` metadata, or for a file
-    the recorder did not close (killed, crashed) or a session file, what its episode events
-    say, as strings like the recorder's. A file that cannot be read is left out."""
+def judged_episodes(rec: Path) -> list[tuple[dict[str, str], bool]]:
+    """Every episode of the files under `rec`, and whether it is complete, by the rule
+    training uses (`training.episodes.is_complete`): the recorder's `episode` metadata, or
+    for a file the recorder did not close (killed, crashed) or a session file, what each
+    start/stop window of its episode events says (`episode_windows`: a session file holds
+    one per episode, as training cuts it), as strings like the recorder's. A file that
+    cannot be read is one episode, not complete, with an empty record."""
     from mcap.exceptions import McapError
 
-    from training.episodes import episode_events, is_complete, judged_by_events, read_metadata
+    from training.episodes import episode_windows, is_complete, judged_by_events, read_metadata
 
-    out = []
+    out: list[tuple[dict[str, str], bool]] = []
     for path in episode_files(rec):
         try:
             meta = read_metadata(path)
             by_events = judged_by_events(meta)
-            events = episode_events(path) if by_events else {}
+            windows = episode_windows(path) if by_events else []
         except (McapError, OSError):
+            out.append(({}, False))
             continue
-        if is_complete(meta, events):
-            out.append(_as_record(events) if by_events else meta["episode"])
+        if not by_events:
+            out.append((meta["episode"], is_complete(meta, {})))
+            continue
+        for events in [w.events() for w in windows] or [{}]:  # no events: the whole file
+            out.append((_as_record(events), is_complete(meta, events)))
     return out
 
 
+def complete_episodes(rec: Path) -> list[dict[str, str]]:
+    """The complete episodes under `rec` (`judged_episodes`), in file order."""
+    return [record for record, complete in judged_episodes(rec) if complete]
+
+
 def _as_record(events: dict[str, Any]) -> dict[str, str]:
-    """Episode events (`training.episodes.episode_events`) as the recorder's strings."""
+    """Episode events (`training.episodes.Window.events`) as the recorder's strings."""
     return {k: str(v).lower() if isinstance(v, bool) else str(v) for k, v in events.items()}
 
 
@@ -281,13 +293,15 @@ def _eval(args: argparse.Namespace, out: Path, state: State, preset: str, dest: 
 
 def data_summary(rec: Path) -> dict[str, Any]:
     """Count, successes and total sim duration of the complete episodes
-    (`complete_episodes`); `partial`: the other files (cut short, e.g. by the sim's shutdown)."""
-    done = complete_episodes(rec)
+    (`judged_episodes`); `partial`: the other episodes (cut short, e.g. by the sim's
+    shutdown) and files that cannot be read."""
+    judged = judged_episodes(rec)
+    done = [record for record, complete in judged if complete]
     # files that carry no sim stamps (e.g. training.synthetic's) add no time
     seconds = sum(int(e.get("stop_sim_ns", 0)) - int(e.get("start_sim_ns", 0)) for e in done) / 1e9
     return {"episodes": len(done), "successes": sum(e.get("success") == "true" for e in done),
             "sim_seconds": round(seconds, 1),
-            "partial": len(episode_files(rec)) - len(done)}  # fmt: skip
+            "partial": len(judged) - len(done)}  # fmt: skip
 
 
 def _ends(per_episode: list[dict[str, Any]]) -> str:
@@ -349,7 +363,7 @@ def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]
         f"`episodes={args.train_episodes}`), {data['sim_seconds']} s of sim time; "
         f"collection wall time {state.wall_s('collect') / 60:.1f} min"
         + (
-            f"; {data['partial']} more file(s) hold an episode cut short (not used)."
+            f"; {data['partial']} more episode(s) cut short or unreadable (not used)."
             if data.get("partial")
             else "."
         ),  # fmt: skip

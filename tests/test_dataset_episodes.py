@@ -203,6 +203,29 @@ def test_split_holds_out_whole_episodes(tmp_path: Path) -> None:
         and not {e.source for e in train} & {e.source for e in val}
     )
     assert split_episodes(eps[:1], 0.2, seed=0) == (eps[:1], [])
+    assert [e.source for e in val] == ["4", "6"]  # as before files held several episodes
+
+
+def test_split_keeps_the_episodes_of_one_file_on_one_side(tmp_path: Path) -> None:
+    """The episodes of a session file (near-identical neighbours) are all held out or all
+    trained on: whole files, each that fits in what is left of round(val_fraction * n)."""
+
+    def files(*sizes: int) -> list[episodes_mod.Episode]:
+        return [episodes_mod.Episode(f"{i}", f"{i:064x}", tmp_path, {"part": k})
+                for i, size in enumerate(sizes) for k in range(size)]  # fmt: skip
+
+    for seed in range(5):
+        train, val = split_episodes(files(4, 4, 4, 4, 4), 0.2, seed)
+        assert len(val) == 4 and len(train) == 16
+        assert not {e.sha256 for e in train} & {e.sha256 for e in val}
+        assert [e.meta["part"] for e in val] == [0, 1, 2, 3]  # in file order
+        # a file too big for the budget stays in training; the small ones fill it
+        train, val = split_episodes(files(1, 1, 8, 1, 1), 0.2, seed)
+        assert "2" not in {e.source for e in val} and len(val) == 2
+    # no file fits: the smallest is held out; one file: nothing is
+    train, val = split_episodes(files(6, 3, 6), 0.1, seed=0)
+    assert {e.source for e in val} == {"1"} and len(train) == 12
+    assert split_episodes(files(5), 0.2, seed=0)[1] == []
 
 
 def _recorded(folder: Path, split: str, events: list[str], kill: str = "") -> Path:
@@ -238,8 +261,8 @@ def test_a_session_file_the_recorder_closed_is_kept_by_the_default_filter(
     tmp_path: Path,
 ) -> None:
     """`htd record --split none` stopped cleanly: complete, so `episodes = complete` keeps
-    it; its episodes (each start and the stop after it) are judged by their events; the
-    first one is what `htd results` counts."""
+    it; its episodes (each start and the stop after it) are judged by their events; here the
+    first one (`episode_events`)."""
     path = _recorded(tmp_path / "a", "none", ["start", "done"])
     meta = read_metadata(path)
     ep = episodes_mod.Episode(str(path), "0" * 64, tmp_path, {"metadata": meta,

@@ -11,9 +11,12 @@ import pytest
 from PIL import Image
 
 from training.cli import train_main
-from training.episodes import load_episode
+from training.episodes import load_episode, load_file_episodes
+from training.lerobot_export import DATA_FILE, EPISODES_FILE, export_lerobot
 from training.models import preset
 from training.synthetic import write_synthetic_dataset
+
+from .test_dataset_episodes import CFG, SESSION, _session
 
 pq = pytest.importorskip("pyarrow.parquet")
 
@@ -45,3 +48,26 @@ def test_export_lerobot_v3(tmp_path: Path) -> None:
     assert pq.read_table(out / "meta" / "tasks.parquet").to_pylist() == [
         {"task_index": 0, "task": "synthetic"}
     ]
+
+
+def test_every_episode_of_a_session_file_is_exported(tmp_path: Path) -> None:
+    """A session file (split = "none") is one LeRobot episode per start/stop window, each
+    with its own frames, in file order, after the episodes of the files before it."""
+    single = write_synthetic_dataset(tmp_path / "rec", episodes=1, seconds=0.5,
+                                     camera_hw=(32, 32))  # fmt: skip
+    session = _session(tmp_path / "rec")
+    info = export_lerobot([*single, session], tmp_path / "lerobot", CFG)
+    eps, _ = load_file_episodes(session, CFG)
+    lengths = [16, *(len(ep) for ep in eps)]
+    assert info["total_episodes"] == 4 and info["total_frames"] == sum(lengths)
+    rows = pq.read_table(tmp_path / "lerobot" / EPISODES_FILE).to_pylist()
+    assert [r["length"] for r in rows] == lengths
+    assert [(r["source"], r["part"]) for r in rows] == [
+        (str(single[0]), 0), *((str(session), k) for k in range(3))]  # fmt: skip
+    table = pq.read_table(tmp_path / "lerobot" / DATA_FILE).to_pydict()
+    assert table["episode_index"] == [e for e, n in enumerate(lengths) for _ in range(n)]
+    # each episode's own frames: observation.state[0] is the seed of the episode it is in
+    state = np.asarray(table["observation.state"])[:, 0]
+    first = [r["dataset_from_index"] for r in rows[1:]]
+    assert state[first].tolist() == [seed for seed, *_ in SESSION]
+    assert {r["tasks"][0] for r in rows[1:]} == {"insert_t"}

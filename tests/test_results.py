@@ -190,6 +190,38 @@ def test_the_data_summary_counts_complete_episodes_only(tmp_path: Path) -> None:
                                          "partial": 2}  # fmt: skip
 
 
+def _session(rec: Path, *episodes: tuple[int, str]) -> Path:
+    """A session file (split = "none") as the recorder closes it: one episode of 1 s per
+    (seed, stop reason), a start every 2 s; reason "": no stop (the sim restarted)."""
+    path = rec / "session_0.mcap"
+    with EpisodeWriter(path) as w:
+        for k, (seed, reason) in enumerate(episodes):
+            ev = {"task": b"insert_t", "seed": seed, "episode": k}
+            w.write(m.EPISODE, m.EpisodeEvent(event=0, **ev), 2 * k * 10**9)
+            if reason:
+                w.write(m.EPISODE, m.EpisodeEvent(event=1, success=int(reason == "done"),
+                                                  reason=reason.encode(), **ev),
+                        (2 * k + 1) * 10**9)  # fmt: skip
+        w.metadata("recorder", {"config": json.dumps({"split": "none"})})
+        w.metadata("episode", {"complete": "true"})  # it says only that the recorder closed it
+    return path
+
+
+def test_a_session_file_counts_each_of_its_episodes(tmp_path: Path) -> None:
+    """Each start/stop window of a session file is one episode, judged by its own stop as
+    training judges it: seed 12 (no stop) and 13 (the sim's shutdown) are cut short."""
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    _episode(rec, 0, seconds=2.0)
+    _session(rec, (10, "done"), (11, "fallen"), (12, ""), (13, "shutdown"), (14, "request"))
+    got = results.complete_episodes(rec)
+    assert [(e["seed"], e["reason"]) for e in got] == [
+        ("0", "done"), ("10", "done"), ("11", "fallen"), ("14", "request")]  # fmt: skip
+    assert results.data_summary(rec) == {"episodes": 4, "successes": 2, "sim_seconds": 5.0,
+                                         "partial": 2}  # fmt: skip
+    assert results.missing_seeds([int(e["seed"]) for e in got], 6, 0) == [1, 2]
+
+
 def test_a_failed_stage_stops_the_run_with_its_command(tmp_path: Path) -> None:
     state = results.State(tmp_path)
     with pytest.raises(SystemExit, match="train/act failed"):

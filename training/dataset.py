@@ -123,14 +123,28 @@ class StepSampler(Sampler[list[int]]):
 def split_episodes(
     episodes: Sequence[Episode], val_fraction: float, seed: int
 ) -> tuple[list[Episode], list[Episode]]:
-    """Hold out round(val_fraction * n) whole episodes (at least one when n >= 2 and
-    val_fraction > 0), chosen by a seeded shuffle of the files sorted by hash."""
-    eps = sorted(episodes, key=lambda e: e.sha256)
-    n_val = min(len(eps) - 1, max(int(val_fraction > 0), round(val_fraction * len(eps))))
-    if n_val <= 0:
-        return list(eps), []
-    order = np.random.default_rng(seed).permutation(len(eps))
-    val = {int(i) for i in order[:n_val]}
-    return [e for i, e in enumerate(eps) if i not in val], [
-        e for i, e in enumerate(eps) if i in val
+    """Hold out whole files, so that the episodes of a session file (near-identical
+    neighbours) are all on one side: by a seeded shuffle of the files sorted by hash (a file's
+    episodes in file order), each file that fits in what is left of round(val_fraction * n)
+    episodes (at least one when n >= 2 and val_fraction > 0); if none fits, the smallest.
+    With one episode per file this is round(val_fraction * n) episodes, as it always was;
+    with one file, nothing is held out."""
+    by_file: dict[str, list[Episode]] = {}
+    for e in sorted(episodes, key=lambda e: e.sha256):
+        by_file.setdefault(e.sha256, []).append(e)
+    files = list(by_file.values())
+    n = len(episodes)
+    budget = min(n - 1, max(int(val_fraction > 0), round(val_fraction * n)))
+    if budget <= 0 or len(files) < 2:
+        return [e for f in files for e in f], []
+    order = [int(i) for i in np.random.default_rng(seed).permutation(len(files))]
+    val: set[int] = set()
+    for i in order:
+        if len(files[i]) <= budget:
+            val.add(i)
+            budget -= len(files[i])
+    if not val:
+        val.add(min(order, key=lambda i: len(files[i])))  # the first of the smallest
+    return [e for i, f in enumerate(files) if i not in val for e in f], [
+        e for i, f in enumerate(files) if i in val for e in f
     ]

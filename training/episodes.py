@@ -149,6 +149,11 @@ class Window(NamedTuple):
     end: int | None
     info: dict[str, Any]
 
+    def events(self) -> dict[str, Any]:
+        """Its `info` with `start_sim_ns` and, if it has a stop, `stop_sim_ns`."""
+        stop = {} if self.stop is None else {"stop_sim_ns": self.stop}
+        return self.info | {"start_sim_ns": self.start} | stop
+
 
 def episode_windows(path: str | os.PathLike[str]) -> list[Window]:
     """The file's episodes by its EpisodeEvent messages, in file order: each start and the
@@ -184,10 +189,7 @@ def episode_events(path: str | os.PathLike[str]) -> dict[str, Any]:
     `episode` and `start_sim_ns` of the first start, `success`, `score`, `reason` and
     `stop_sim_ns` of the stop after it (each only if the file has that event)."""
     windows = episode_windows(path)
-    if not windows:
-        return {}
-    w = windows[0]
-    return w.info | {"start_sim_ns": w.start} | ({} if w.stop is None else {"stop_sim_ns": w.stop})
+    return windows[0].events() if windows else {}
 
 
 def _split(metadata: Mapping[str, Mapping[str, str]]) -> str | None:

@@ -3,7 +3,10 @@
     htd train export-lerobot --data DIR --out DIR [--preset htd] [--set model.image_hw=[H,W]]
 
 The frames are the training frames (episodes.py: 30 Hz on the policy's ticks, images at the
-model's image size), so both see the same data. Layout (one data file, one episodes file):
+model's image size), so both see the same data, and so are the episodes: one LeRobot episode
+per episode of each file (`load_file_episodes`; a session file holds several), in order,
+with its file (`source`, `sha256`) and its place in it (`part`) in the episodes file.
+Layout (one data file, one episodes file):
 
     meta/info.json  meta/stats.json  meta/tasks.parquet  meta/episodes/chunk-000/file-000.parquet
     data/chunk-000/file-000.parquet
@@ -21,6 +24,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import logging
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -29,7 +33,9 @@ import numpy as np
 
 from training.models.config import ACT_KEYS, ModelConfig
 
-from .episodes import Episode, find_episodes, load_episode
+from .episodes import Episode, find_episodes, load_file_episodes
+
+log = logging.getLogger(__name__)
 
 CODEBASE_VERSION = "v3.0"
 DATA_FILE = "data/chunk-000/file-000.parquet"
@@ -78,7 +84,7 @@ def export_lerobot(
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    episodes = [load_episode(f, config, rate_hz) for f in files]
+    episodes = _load_all(files, config, rate_hz)
     touch = all("tactile" in ep.arrays for ep in episodes)
     features = _features(config, touch)
     tasks: dict[str, int] = {}
@@ -127,6 +133,7 @@ def export_lerobot(
                 "meta/episodes/file_index": 0,
                 "source": ep.source,
                 "sha256": ep.sha256,
+                "part": int(ep.meta.get("part", 0)),  # its place in a file of several
             }
         )
         index += n
@@ -155,6 +162,20 @@ def export_lerobot(
     }
     (out / "meta" / "info.json").write_text(json.dumps(info, indent=2))
     return info
+
+
+def _load_all(files: Sequence[Path], config: ModelConfig, rate_hz: float) -> list[Episode]:
+    """Every episode of each file, in order (a session file holds several); one that cannot
+    be an episode (e.g. under 2 frames) is skipped with a log line, as training skips it."""
+    out: list[Episode] = []
+    for f in files:
+        episodes, errors = load_file_episodes(f, config, rate_hz)
+        out += episodes
+        for e in errors:
+            log.warning("skipping %s: %s", f, e)
+    if not out:
+        raise ValueError(f"no episodes to export in {len(files)} file(s)")
+    return out
 
 
 def _png(chw: np.ndarray) -> bytes:
