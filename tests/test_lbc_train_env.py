@@ -99,19 +99,23 @@ def test_time_out_is_not_termination(model) -> None:  # type: ignore[no-untyped-
     assert info["terms"]["termination"][0] == 0.0
 
 
-def test_randomization_per_robot_on_one_model(model) -> None:  # type: ignore[no-untyped-def]
-    env = LBCEnv(EnvConfig(num_envs=4), model)
+def test_randomization_per_robot_into_its_chunks_model(model) -> None:  # type: ignore[no-untyped-def]
+    env = LBCEnv(EnvConfig(num_envs=4, physics_threads=2), model)
     r, c = env.randomizer, RandomizationConfig()
     assert np.all((r.friction >= c.friction[0]) & (r.friction <= c.friction[1]))
     assert np.all(np.abs(r.mass_delta) <= 5.0) and len(set(r.mass_delta.tolist())) == 4
     nominal = r.nominal["mass"]
-    env.physics._apply(2)  # robot 2's row into the shared model, as before it steps
-    assert model.body_mass[env.pelvis] == pytest.approx(nominal + r.mass_delta[2])
-    assert model.geom_friction[0, 0] == pytest.approx(r.friction[2])
-    np.testing.assert_allclose(model.actuator_gainprm[env.lower_act, 0], r.kp[2])
-    np.testing.assert_allclose(model.actuator_biasprm[env.lower_act, 1:3], -np.stack(
+    ph = env.physics
+    assert [list(k) for k in ph.chunks] == [[0, 1], [2, 3]]  # type: ignore[attr-defined]
+    m2 = ph._apply(2)  # type: ignore[attr-defined]  # robot 2's row, as before it steps
+    assert m2 is ph.models[1] and m2 is not model  # type: ignore[attr-defined]
+    assert m2.body_mass[env.pelvis] == pytest.approx(nominal + r.mass_delta[2])
+    assert m2.geom_friction[0, 0] == pytest.approx(r.friction[2])
+    np.testing.assert_allclose(m2.actuator_gainprm[env.lower_act, 0], r.kp[2])
+    np.testing.assert_allclose(m2.actuator_biasprm[env.lower_act, 1:3], -np.stack(
         [r.kp[2], r.kd[2]], axis=1))  # fmt: skip
     obs, *_ = env.step(np.zeros((4, 15)))
+    assert model.body_mass[env.pelvis] == nominal  # the shared model stays nominal
     assert not np.array_equal(obs["policy"], obs["critic"])  # observation noise
     noise = obs["policy"][:, 13:28] - obs["critic"][:, 13:28]
     assert np.all(np.abs(noise) <= 0.01 + 1e-6)
@@ -208,3 +212,80 @@ def test_world_fields_rebuild_only_the_robots_drawn(model) -> None:  # type: ign
     np.testing.assert_allclose(after["actuator_gainprm"][1, env.lower_act, 0], r.kp[1])
     assert after["body_mass"][1, env.pelvis] == pytest.approx(r.nominal["mass"] + r.mass_delta[1])
     assert not np.array_equal(after["actuator_gainprm"][1], before["actuator_gainprm"][1])
+
+
+def _rollout(model, threads: int) -> tuple[list[dict[str, np.ndarray]], list[np.ndarray], LBCEnv]:  # type: ignore[no-untyped-def]
+    """5 randomized robots (noise, pushes every few steps), 12 control steps with two
+    time-outs each and robot 0 laid on the floor at step 3 (a termination reset)."""
+    rand = RandomizationConfig(push_interval_s=(0.04, 0.1))
+    env = LBCEnv(EnvConfig(num_envs=5, seed=11, episode_s=0.1, physics_threads=threads,
+                           randomization=rand), model)  # fmt: skip
+    rng = np.random.default_rng(4)
+    obs, rows = [env.reset()], []
+    for k in range(12):
+        if k == 3:
+            d = env.physics.datas[0]  # type: ignore[attr-defined]
+            d.qpos[3:7] = [np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0]
+            d.qpos[2] = 0.15
+        o, r, done, info = env.step(rng.normal(scale=0.4, size=(5, 15)))
+        if k == 3:  # on the floor: terminated, its floor contacts counted
+            assert done[0] and info["terms"]["undesired_contacts"][0] < 0
+        obs.append(o)
+        rows += [r, done, info["fallen"], *info["terms"].values()]
+    return obs, rows, env
+
+
+def test_physics_threads_give_the_serial_results_bitwise(model) -> None:  # type: ignore[no-untyped-def]
+    (o1, r1, e1), (o2, r2, e2) = _rollout(model, 1), _rollout(model, 2)
+    assert e1.physics.threads == 1 and e2.physics.threads == 2  # type: ignore[attr-defined]
+    for a, b in zip(o1, o2, strict=True):
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    for x, y in zip(r1, r2, strict=True):
+        np.testing.assert_array_equal(x, y)
+    ended = [len(e.finished) for e in (e1, e2)]
+    assert ended[0] == ended[1] >= 10 and not all(t for *_, t in e1.finished)  # a fall too
+    np.testing.assert_array_equal(e1.randomizer.friction, e2.randomizer.friction)
+    for name in ("qpos", "qvel", "cfrc", "env_contact", "com"):
+        np.testing.assert_array_equal(getattr(e1.physics, name), getattr(e2.physics, name))
+
+
+def test_physics_threads_config() -> None:
+    import os
+
+    cores = len(os.sched_getaffinity(0))
+    assert EnvConfig().physics_threads == 0  # all cores by default
+    assert LBCEnv(EnvConfig(num_envs=64, randomization=NO_RAND)).physics.threads == min(cores, 64)  # type: ignore[attr-defined]
+    assert LBCEnv(EnvConfig(num_envs=2, physics_threads=8)).physics.threads == 2  # type: ignore[attr-defined]
+    for bad in (-1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match=r"EnvConfig.physics_threads must be an int >= 0"):
+            EnvConfig(physics_threads=bad)  # type: ignore[arg-type]
+
+
+def test_physics_threads_reach_the_env_from_the_cli(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    pytest.importorskip("rsl_rl")
+    from training.lbc import cli
+
+    seen: list = []  # type: ignore[type-arg]
+    monkeypatch.setattr(cli, "train_teacher", seen.append)
+    args = ["train", "--stage", "teacher", "--out", str(tmp_path), "--set"]
+    cli.main([*args, "env.physics_threads=3"])
+    assert seen[0].env.physics_threads == 3
+    with pytest.raises(ValueError, match="EnvConfig.physics_threads must be an int >= 0"):
+        cli.main([*args, "env.physics_threads=-2"])
+    with pytest.raises(SystemExit, match="env.physics_threads=2.5: expected int"):
+        cli.main([*args, "env.physics_threads=2.5"])
+
+
+def test_bench_physics_threads_flag(capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    from training.lbc import bench_physics
+
+    assert bench_physics.main(["--envs", "2", "--steps", "1", "--threads", "2", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["physics_threads"] == 2 and res["envs"] == 2 and res["steps_per_s"] > 0
+    with pytest.raises(SystemExit):
+        bench_physics.main(["--threads", "-1"])

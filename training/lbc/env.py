@@ -1,5 +1,5 @@
-"""Vectorised-in-process LBC training environment: N G1 robots, one MjData each on one shared
-MjModel, 200 Hz physics, 50 Hz control (4 physics steps per action), numpy batches.
+"""Vectorised-in-process LBC training environment: N G1 robots, one MjData each (physics.py),
+200 Hz physics, 50 Hz control (4 physics steps per action), numpy batches.
 
     env = LBCEnv(EnvConfig(num_envs=16))
     obs = env.reset()                       # dict of (N, .) float32 arrays
@@ -23,10 +23,12 @@ Episodes end on the fallen rule (DESIGN §4b: pelvis z < 0.18 m or gravity z > -
 unstable physics (terminated), or after `episode_s` (time-out). Ended robots are reset
 inside `step`; the returned observation is then the new episode's first.
 
-Physics (`EnvConfig.physics`, physics.py): "mujoco" steps one MjData per robot in a loop (this
-CPU); "warp" steps all robots as the worlds of one MuJoCo Warp `Data` on `EnvConfig.device`
-(a GPU at scale; Warp's "cpu" device in the tests). The engine is the only part that touches
-the physics state; everything here is array code on (N, ...) batches shared by both.
+Physics (`EnvConfig.physics`, physics.py): "mujoco" steps one MjData per robot on
+`EnvConfig.physics_threads` CPU threads (chunks of robots, one model copy each; the results
+do not depend on the thread count); "warp" steps all robots as the worlds of one MuJoCo Warp
+`Data` on `EnvConfig.device` (a GPU at scale; Warp's "cpu" device in the tests). The engine
+is the only part that touches the physics state; everything here is array code on (N, ...)
+batches shared by both.
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ from common import robot
 from . import rewards, spatial
 from .arm_motion import ArmConfig, ArmMotion, load_arm_clips
 from .commands import CommandCurriculum, CurriculumConfig
-from .physics import PHYSICS, Layout, Physics, make_physics
+from .physics import PHYSICS, Layout, Physics, make_physics, resolve_threads
 from .randomization import RandomizationConfig, Randomizer
 
 CONTROL_DT: Final = 0.02
@@ -67,7 +69,10 @@ class EnvConfig:
     (e.g. an arm brushing the torso under the arm disturbance) count for the undesired-contact
     penalty (False: only contacts of non-foot bodies with the environment count);
     physics: "mujoco" or "warp" (physics.py); device: where "warp" runs ("cuda:0", "cpu";
-    "mujoco" runs on "cpu" only).
+    "mujoco" runs on "cpu" only); physics_threads: the threads "mujoco" steps the robots on
+    (0 = every core this process may run on, `os.sched_getaffinity`; at most one per robot;
+    the results are the same for any value; set it when several training processes share
+    a machine; "warp" ignores it).
     """
 
     num_envs: int = 16
@@ -83,6 +88,7 @@ class EnvConfig:
     self_contacts_undesired: bool = False
     physics: str = "mujoco"
     device: str = "cpu"
+    physics_threads: int = 0
     rewards: rewards.RewardConfig = field(default_factory=rewards.RewardConfig)
     randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
@@ -98,6 +104,7 @@ class EnvConfig:
         if self.physics == "mujoco" and self.device != "cpu":
             raise ValueError(f"EnvConfig.device {self.device!r}: physics 'mujoco' runs on "
                              "'cpu' only (use physics 'warp' for a GPU)")  # fmt: skip
+        resolve_threads(self.physics_threads, self.num_envs)  # raises naming the key
         if self.episode_s <= 0 or not 0 < self.resample_s[0] <= self.resample_s[1]:
             raise ValueError("EnvConfig: episode_s > 0 and 0 < resample_s[0] <= [1]")
 
@@ -124,7 +131,7 @@ class LBCEnv:
         self._scratch = mujoco.MjData(m)  # initial poses (kinematics only)
         self._index(m)
         self.physics: Physics = make_physics(cfg.physics, m, n, self.layout, cfg.max_qvel,
-                                             cfg.device)  # fmt: skip
+                                             cfg.device, cfg.physics_threads)  # fmt: skip
         self.randomizer = Randomizer(cfg.randomization, m, n, self.lower_act,
                                      np.array([self.pelvis, self.torso]))  # fmt: skip
         clips = load_arm_clips(cfg.arms.mcap) if cfg.arms.mcap else []

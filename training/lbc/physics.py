@@ -1,8 +1,12 @@
 """The two physics engines of the LBC training env: one environment definition, two steppers.
 
-- `MujocoPhysics` ("mujoco"): one `MjData` per robot on the shared `MjModel`, stepped in a
-  Python loop; each robot's randomized parameters are written into the shared model right
-  before it steps. For this CPU and for tests.
+- `MujocoPhysics` ("mujoco"): one `MjData` per robot, stepped on T threads
+  (`EnvConfig.physics_threads`), each over a fixed contiguous chunk of the robots and its
+  own copy of the `MjModel` (taken at construction); each robot's randomized parameters are
+  written into its chunk's model copy right before it steps. MuJoCo's bindings release the
+  GIL inside `mj_step`, so the chunks step in parallel; every robot sees the same model
+  values and runs the same code as in one serial loop, so the results do not depend on T
+  (bitwise; tests compare T = 1 and 2). The CPU path, and the tests'.
 - `WarpPhysics` ("warp"): MuJoCo Warp (`mujoco_warp`), all robots as the worlds of one
   batched `Data`, each randomized field a per-world model array, one batched `step` per
   physics step. On a CUDA device this is the scale-out path (thousands of robots on one GPU);
@@ -24,6 +28,9 @@ state (MuJoCo computes them before integrating) and `cfrc_ext` from `rnePostCons
 
 from __future__ import annotations
 
+import concurrent.futures
+import copy
+import os
 from typing import Any, Final, Protocol
 
 import mujoco
@@ -32,8 +39,8 @@ import numpy as np
 from common import robot
 
 PHYSICS: Final = ("mujoco", "warp")
-_BAD = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
-        mujoco.mjtWarning.mjWARN_BADQVEL)  # fmt: skip
+_BAD = np.array([mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
+                 mujoco.mjtWarning.mjWARN_BADQVEL], int)  # fmt: skip
 
 
 class Layout:
@@ -110,57 +117,101 @@ class _Arrays:
         self.healthy = np.ones(n, bool)
 
 
+def resolve_threads(threads: int, n: int) -> int:
+    """Threads `MujocoPhysics` uses for `threads` (0 = every CPU this process may run on)
+    and n robots: at most one per robot."""
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 0:
+        raise ValueError(f"EnvConfig.physics_threads must be an int >= 0 (0 = all cores), "
+                         f"got {threads!r}")  # fmt: skip
+    if threads == 0:
+        threads = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+            os.cpu_count() or 1)  # fmt: skip
+    return max(1, min(threads, n))
+
+
 class MujocoPhysics(_Arrays):
-    """One MjData per robot, stepped in a loop (see the module docstring)."""
+    """One MjData per robot, stepped on `threads` threads (see the module docstring).
+
+    Chunk k (robots `chunks[k]`, contiguous) owns `models[k]`, a copy of the model taken
+    here: the shared model `model` is never written (it stays nominal, as on Warp); edit
+    the model before building the env, not `env.model` after. The calling thread steps
+    chunk 0, a persistent pool the others; a chunk is stepped by one thread at a time and
+    writes only its own robots' rows of the gathered arrays."""
 
     name = "mujoco"
 
-    def __init__(self, m: mujoco.MjModel, n: int, layout: Layout, max_qvel: float) -> None:
+    def __init__(self, m: mujoco.MjModel, n: int, layout: Layout, max_qvel: float,
+                 threads: int = 1) -> None:  # fmt: skip
         self._alloc(m, n, layout)
         self.max_qvel = max_qvel
         self.datas = [mujoco.MjData(m) for _ in range(n)]
         self.params: dict[str, np.ndarray] = {}
-        self._f6 = np.zeros(6)
+        self.threads = t = resolve_threads(threads, n)
+        bounds = [k * n // t for k in range(t + 1)]
+        self.chunks = [range(bounds[k], bounds[k + 1]) for k in range(t)]
+        self.owner = np.repeat(np.arange(t), np.diff(bounds))  # robot -> chunk
+        self.models = [copy.copy(m) for _ in range(t)]
+        self._f6 = [np.zeros(6) for _ in range(t)]
+        body = m.geom_bodyid  # per geom: a robot body?, its non-foot slot (-1: none)
+        self._geom_robot = layout.is_robot[body]
+        self._geom_slot = np.where(self._geom_robot, layout.nonfoot_slot[body], -1)
+        self._pool = (concurrent.futures.ThreadPoolExecutor(t - 1, "mujoco-physics")
+                      if t > 1 else None)  # fmt: skip
 
     def set_params(self, params: dict[str, np.ndarray]) -> None:
         self.params = params
 
-    def _apply(self, i: int) -> None:
-        m = self.model
+    def _apply(self, i: int) -> mujoco.MjModel:
+        """Robot i's randomized fields into its chunk's model copy, which is returned."""
+        m = self.models[self.owner[i]]
         for name, value in self.params.items():
             getattr(m, name)[:] = value[i]
+        return m
 
     def reset(self, ids: np.ndarray, qpos: np.ndarray, ctrl: np.ndarray) -> None:
-        m = self.model
         for k, i in enumerate(ids):
             d = self.datas[i]
+            m = self._apply(i)
             mujoco.mj_resetData(m, d)
             d.qpos[:] = qpos[k]
             d.ctrl[:] = ctrl[k]
-            self._apply(i)
             mujoco.mj_forward(m, d)
-            self._gather(i, d)
+            self._gather(i, d, m, self._f6[self.owner[i]])
         self.healthy[ids] = True
 
     def step(self, ctrl: np.ndarray, kick: np.ndarray | None, substeps: int) -> None:
-        m = self.model
-        for i, d in enumerate(self.datas):
+        if self._pool is None:
+            self._step_chunk(0, ctrl, kick, substeps)
+            return
+        futures = [self._pool.submit(self._step_chunk, k, ctrl, kick, substeps)
+                   for k in range(1, self.threads)]  # fmt: skip
+        try:
+            self._step_chunk(0, ctrl, kick, substeps)
+        finally:  # every chunk has stopped before this returns or raises
+            concurrent.futures.wait(futures)
+        for f in futures:
+            f.result()  # re-raises a chunk's exception
+
+    def _step_chunk(self, k: int, ctrl: np.ndarray, kick: np.ndarray | None,
+                    substeps: int) -> None:  # fmt: skip
+        f6 = self._f6[k]
+        for i in self.chunks[k]:
             if not self.healthy[i]:
                 continue
-            self._apply(i)
+            d = self.datas[i]
+            m = self._apply(i)
             d.ctrl[:] = ctrl[i]
             if kick is not None:
                 d.qvel[0:2] += kick[i]
-            for _ in range(substeps):
-                mujoco.mj_step(m, d)
+            mujoco.mj_step(m, d, substeps)  # the GIL is released inside
             mujoco.mj_rnePostConstraint(m, d)
-            bad = any(d.warning[w].number for w in _BAD)
-            self.healthy[i] = bool(not bad and np.all(np.isfinite(d.qvel))
-                                   and np.max(np.abs(d.qvel)) < self.max_qvel)  # fmt: skip
+            bad = d.warning.number[_BAD].any()
+            # the max is NaN if any qvel is, and a NaN or inf max fails the comparison
+            self.healthy[i] = not bad and bool(np.abs(d.qvel).max() < self.max_qvel)
             if self.healthy[i]:
-                self._gather(i, d)
+                self._gather(i, d, m, f6)
 
-    def _gather(self, i: int, d: mujoco.MjData) -> None:
+    def _gather(self, i: int, d: mujoco.MjData, m: mujoco.MjModel, f6: np.ndarray) -> None:
         lay = self.layout
         self.qpos[i] = d.qpos
         self.qvel[i] = d.qvel
@@ -171,14 +222,17 @@ class MujocoPhysics(_Arrays):
         self.com[i] = d.subtree_com[lay.pelvis]
         self.cfrc[i] = d.cfrc_ext
         self.env_contact[i] = 0.0
-        if d.ncon:
-            force = np.empty(d.ncon)
-            for c in range(d.ncon):
-                mujoco.mj_contactForce(self.model, d, c, self._f6)
-                force[c] = np.linalg.norm(self._f6[:3])
-            geom = np.stack([d.contact.geom1, d.contact.geom2], axis=1)
-            self.env_contact[i] = env_contact_force(lay, self.model, np.zeros(d.ncon, int),
-                                                    geom, force, 1)[0]  # fmt: skip
+        if d.ncon:  # `env_contact_force`, computing the forces of the counted contacts only
+            geom = d.contact.geom
+            robot, slot = self._geom_robot[geom], self._geom_slot[geom]
+            slot = np.where(robot[:, 0], slot[:, 0], slot[:, 1])
+            keep = np.flatnonzero((robot[:, 0] != robot[:, 1]) & (slot >= 0))
+            if len(keep):
+                force = np.empty(len(keep))
+                for k, c in enumerate(keep):
+                    mujoco.mj_contactForce(m, d, c, f6)
+                    force[k] = np.linalg.norm(f6[:3])
+                np.maximum.at(self.env_contact[i], slot[keep], force)
 
 
 #: Model fields the randomizer writes (all per-world "*" fields in MuJoCo Warp).
@@ -314,11 +368,12 @@ class WarpPhysics(_Arrays):
 
 
 def make_physics(name: str, m: mujoco.MjModel, n: int, layout: Layout, max_qvel: float,
-                 device: str) -> Physics:  # fmt: skip
+                 device: str, threads: int = 1) -> Physics:  # fmt: skip
+    """threads: `MujocoPhysics`' threads (0 = all cores); "warp" ignores it."""
     if name == "mujoco":
         if device != "cpu":
             raise ValueError(f"env.device {device!r}: physics 'mujoco' runs on 'cpu' only")
-        return MujocoPhysics(m, n, layout, max_qvel)
+        return MujocoPhysics(m, n, layout, max_qvel, threads)
     if name == "warp":
         return WarpPhysics(m, n, layout, max_qvel, device)
     raise ValueError(f"env.physics {name!r}; valid: {', '.join(PHYSICS)}")
