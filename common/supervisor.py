@@ -51,6 +51,11 @@ class Profile:
         dup = {n for n in names if names.count(n) > 1}
         if dup:
             raise ConfigError(f"service: duplicate names {sorted(dup)}")
+        keys = {f.name for f in dataclasses.fields(Profile)}
+        clash = sorted(set(names) & keys)
+        if clash:  # `--set NAME.KEY=VALUE` could not tell the service from the profile key
+            raise ConfigError(f"service: names {clash} are profile keys; rename the service "
+                              f"(profile keys: {', '.join(sorted(keys))})")  # fmt: skip
         for s in self.service:
             for dep in s.after:
                 if dep not in names:

@@ -99,6 +99,10 @@ def test_profile_mistakes_are_config_errors(tmp_path) -> None:
     path.write_text('[[service]]\nname = "a"\nkind = "talker"\n[service.config]\nratehz = 1\n')
     with pytest.raises(ConfigError, match=r"unknown key service\.a\.config\.ratehz"):
         load_profile(str(path))
+    # a service named like a profile key: `--set bus.X=...` could not say which it meant
+    path.write_text('[[service]]\nname = "bus"\nkind = "talker"\n')
+    with pytest.raises(ConfigError, match=r"names \['bus'\] are profile keys; rename"):
+        load_profile(str(path))
 
 
 def test_set_overrides_reach_a_service_config_or_the_profile() -> None:
