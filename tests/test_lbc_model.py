@@ -247,3 +247,29 @@ def test_the_bench_takes_model_backend_settings(lm: LBCModel) -> None:
     assert r["model"] == {"yaw_rate": 1.5} and r["falls"] == 0 and r["steps"] == 30
     with pytest.raises(ConfigError, match="unknown key --model yaw_rat; valid keys: angle_acc"):
         run_bench(envs=1, steps=1, workers=1, model={"yaw_rat": 1.5})
+
+
+def _knee_feedforward(sim: Physics, lm: LBCModel, measured: bool, bend: float) -> np.ndarray:
+    """Feed-forward knee torques [N m] when the measured legs are `bend` rad deeper in the
+    knees (half of it at the hips and ankles) than the reference they started from."""
+    sim.reset(0)
+    p0 = Proprio.from_sim(sim.state())
+    lbc = ModelBasedLBC(replace(ModelBackendConfig(), ff_measured=measured), lm=lm)
+    lbc.reset(p0)
+    q = p0.q.copy()
+    q[[3, 9]] += bend
+    q[[0, 6, 4, 10]] -= bend / 2
+    lbc._measure(p0._replace(q=q))
+    return lbc._feedforward()[[3, 9]]
+
+
+def test_the_feedforward_holds_the_posture_the_robot_is_in(sim: Physics, lm: LBCModel) -> None:
+    """`ff_measured`: the gravity torques are those of the measured configuration, so knees
+    that sag deeper than the reference get more torque; on the reference they would not."""
+    for measured in (True, False):
+        straight, sagged = (_knee_feedforward(sim, lm, measured, b) for b in (0.0, 0.4))
+        more = np.abs(sagged) - np.abs(straight)
+        if measured:
+            assert np.all(more > 4.0), (straight, sagged)
+        else:
+            assert np.all(more < 1.0), (straight, sagged)

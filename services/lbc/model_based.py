@@ -11,8 +11,9 @@ Each 50 Hz tick:
 2. Balance: the measured COM and COM velocity give the divergent component of motion
    xi = c + c'/omega; the desired centre of pressure is p = c_ref + (1 + k)(xi - c_ref),
    clipped to the support polygon; it is split between the feet (closer foot carries more).
-3. Feed-forward: the joint torques that hold `q_ref` against gravity with those foot forces,
-   tau = g(q_ref) - sum_i J_i(p_i)^T f_i, become position offsets tau / kp, because the sim
+3. Feed-forward: the joint torques that hold the robot against gravity with those foot
+   forces, tau = g(q) - sum_i J_i(q, p_i)^T f_i, on the measured configuration q
+   (`ff_measured`; else on q_ref), become position offsets tau / kp, because the sim
    tracks targets with a PD of stiffness kp (DESIGN §4b). Target = q_ref + tau / kp, plus
    kd / kp * dq_ref (`lead_velocity`), which cancels the PD's damping of the reference's
    own motion.
@@ -336,17 +337,22 @@ class ModelBasedLBC:
         self.q_ref = self.conf.q.copy()
 
     def _feedforward(self) -> np.ndarray:
-        """Lower-joint torques holding q_ref with the balance-feedback foot forces, [N m]."""
+        """Lower-joint torques holding the measured posture (`ff_measured`, else q_ref) with
+        the balance-feedback foot forces, [N m]; the DCM law's c_ref is q_ref's COM."""
         lm, m, d, c = self.lm, self.lm.model, self.dd, self.cfg
         assert self.q_ref is not None
         d.qpos[:] = self.q_ref
         d.qvel[:] = 0.0
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
+        c_ref = d.subtree_com[0].copy()
+        if c.ff_measured:
+            d.qpos[:] = self.dm.qpos
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
         mujoco.mj_comVel(m, d)
         bias = np.zeros(m.nv)
         mujoco.mj_rne(m, d, 0, bias)
-        c_ref = d.subtree_com[0].copy()
         c_meas, v_meas = self.dm.subtree_com[0], self.dm.subtree_linvel[0]
         omega = np.sqrt(GRAVITY / max(c_ref[2], 0.2))
         xi = c_meas[:2] + v_meas[:2] / omega

@@ -37,6 +37,11 @@ class ModelBackendConfig:
     i_angle_max: float = 0.15  # [rad]
     i_height_max: float = 0.05  # [m]
     feedforward: bool = True
+    # the feed-forward's gravity torques and foot-force Jacobians on the measured
+    # configuration (else on the reference's): when the legs sag away from the reference
+    # under load, the torques are those of the posture the robot is in (12 seeds of long
+    # episodes: 87 falls against 107, every error 2-9 % lower; docs/lbc.md)
+    ff_measured: bool = True
     # the sim's PD damps the reference's own motion (-kd dq): lead the target by
     # kd / kp * dq_ref (the reference's joint velocity over the last tick); cuts the waist's
     # lag behind a torso move by 35-60 %
