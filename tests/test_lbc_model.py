@@ -273,3 +273,28 @@ def test_the_feedforward_holds_the_posture_the_robot_is_in(sim: Physics, lm: LBC
             assert np.all(more > 4.0), (straight, sagged)
         else:
             assert np.all(more < 1.0), (straight, sagged)
+
+
+def _reference_pelvis_tilt(sim: Physics, lm: LBCModel, max_tilt: float) -> float:
+    """Largest tilt from upright [rad] of the IK reference's pelvis over 3 s of a deep
+    forward bend (the measured state held at the start: the IK alone)."""
+    sim.reset(0)
+    p = Proprio.from_sim(sim.state())
+    lbc = ModelBasedLBC(replace(ModelBackendConfig(), max_pelvis_tilt=max_tilt), lm=lm)
+    lbc.reset(p)
+    cmd = NEUTRAL._replace(height=0.6, pitch=1.5)
+    tilt = 0.0
+    for _ in range(150):
+        lbc.act(cmd, p)
+        assert lbc.q_ref is not None
+        z = quat_to_mat(lbc.q_ref[3:7])[:, 2]
+        tilt = max(tilt, float(np.arccos(np.clip(z[2], -1.0, 1.0))))
+    return tilt
+
+
+def test_the_pelvis_tilt_limit_holds_in_the_ik(sim: Physics, lm: LBCModel) -> None:
+    """`max_pelvis_tilt`: the IK keeps its pelvis within the limit where, without it, a
+    deep bend tilts the pelvis further (the sim calls a pelvis past ~75 deg a fall)."""
+    free = _reference_pelvis_tilt(sim, lm, 0.0)
+    assert free > 0.8, free
+    assert _reference_pelvis_tilt(sim, lm, 0.6) < 0.6 + 0.02

@@ -19,7 +19,10 @@ Each 50 Hz tick:
    own motion.
 4. A slow integrator on the measured torso roll/pitch/yaw and height removes the remaining
    steady-state error (PD sag the model does not predict).
-5. The foot anchors (the IK's foot targets, the support polygon, the COM target and the
+5. Limits: joint ranges and speeds, and the pelvis tilt from upright (`max_pelvis_tilt`;
+   the torso's large pitch and roll commands are shared between the waist and the pelvis,
+   and a pelvis past ~75 deg is a fall by DESIGN's definition, however balanced).
+6. The foot anchors (the IK's foot targets, the support polygon, the COM target and the
    stance heading) follow the measured feet with time constant `reanchor_s` while a foot
    lies flat on the floor, so that a foot that slipped is not dragged back and the COM is
    kept over where the feet are, not where they were at reset.
@@ -32,6 +35,8 @@ Velocity commands are ignored and counted (`velocity_ignored`): this backend doe
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import mink
 import mujoco
@@ -120,6 +125,26 @@ class _HeadingTask(mink.Task):
         return ((x[0] * dx[1] - x[1] * dx[0]) / max(x[0] ** 2 + x[1] ** 2, 1e-6))[None]
 
 
+class _TiltLimit(mink.Limit):
+    """Body `body`'s tilt from upright at most `max_tilt` [rad]: with z the body's z axis in
+    the world, d(z_z) = ((z x e_z)^T J_rot) dq, so z_z + that >= cos(max_tilt), approached
+    at rate `gain` (as mink's configuration limit)."""
+
+    def __init__(self, model: mujoco.MjModel, body: int, max_tilt: float, gain: float = 0.5):
+        self.model, self.body, self.gain = model, body, gain
+        self.cos_max = float(np.cos(max_tilt))
+        self._jr = np.zeros((3, model.nv))
+
+    def compute_qp_inequalities(self, configuration: mink.Configuration, dt: float) -> Any:
+        del dt
+        d = configuration.data
+        z = d.xmat[self.body].reshape(3, 3)[:, 2]
+        mujoco.mj_jacBody(self.model, d, None, self._jr, self.body)
+        a = np.cross(z, np.array([0.0, 0.0, 1.0])) @ self._jr
+        return mink.limits.Constraint(G=-a[None, :],
+                                      h=np.array([self.gain * (z[2] - self.cos_max)]))  # fmt: skip
+
+
 class ModelBasedLBC:
     """Model-based whole-body controller (see the module docstring)."""
 
@@ -163,6 +188,8 @@ class ModelBasedLBC:
         self.constraints = [mink.DofFreezingTask(m, dof_indices=arm_dofs)]
         lower = {robot.BODY_JOINTS[i]: c.max_joint_vel for i in range(robot.N_LOWER)}
         self.limits = [mink.ConfigurationLimit(m), mink.VelocityLimit(m, lower)]
+        if c.max_pelvis_tilt > 0:
+            self.limits.append(_TiltLimit(m, lm.pelvis, c.max_pelvis_tilt))
         self.pelvis_task = mink.FrameTask("pelvis", "body", 0.0, c.pelvis_upright_cost)
         self.tasks = [*self.feet_tasks, self.pelvis_task, self.torso_task, self.height_task,
                       self.heading_task, self.com_task, self.posture_task]  # fmt: skip

@@ -46,6 +46,11 @@ class ModelBackendConfig:
     # kd / kp * dq_ref (the reference's joint velocity over the last tick); cuts the waist's
     # lag behind a torso move by 35-60 %
     lead_velocity: bool = True
+    # the IK keeps the pelvis tilt from upright below this [rad] (65 deg; a linearised
+    # inequality; 0: no limit): the sim, like the robot's safety layer, calls a pelvis
+    # tilted past ~75.5 deg (projected gravity z > -0.25) a fall, however well balanced
+    # (12 seeds of long episodes: 68 falls against 87; docs/lbc.md)
+    max_pelvis_tilt: float = 1.13
     pelvis_frame: bool = True  # torso command relative to the pelvis heading (else the feet's)
     # foot anchors follow the measured feet (a flat foot on the floor) with this time
     # constant [s], so that a foot that slipped is not pulled back; 0: anchored at reset
@@ -68,6 +73,9 @@ class ModelBackendConfig:
             if not getattr(self, key) >= 0:
                 raise ValueError(f"ModelBackendConfig.{key}: {getattr(self, key)}; must be >= 0 "
                                  "(0: no acceleration limit)")  # fmt: skip
+        if not 0 <= self.max_pelvis_tilt < 1.5708:
+            raise ValueError(f"ModelBackendConfig.max_pelvis_tilt: {self.max_pelvis_tilt}; must "
+                             "be in [0, pi/2) rad (0: no limit)")  # fmt: skip
         if not (self.reanchor_tilt > 0 and self.reanchor_z > 0):
             raise ValueError(f"ModelBackendConfig.reanchor_tilt, reanchor_z: {self.reanchor_tilt}, "
                              f"{self.reanchor_z}; must be > 0")  # fmt: skip
