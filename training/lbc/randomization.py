@@ -2,7 +2,8 @@
 
 Per robot, drawn at each reset; `Randomizer.world_fields` gives every robot's model fields,
 which the physics engine applies (physics.py: the MuJoCo loop writes a robot's row into its
-thread's copy of the MjModel right before that robot steps, MuJoCo Warp holds per-world model arrays):
+thread's copy of the MjModel right before that robot steps, MuJoCo Warp holds per-world
+model arrays):
 
 | paper | here |
 |---|---|
@@ -106,8 +107,9 @@ class Randomizer:
     def world_fields(self) -> dict[str, np.ndarray]:
         """Every robot's randomized model fields, whole: {field name: (N, *field shape)}, for
         the physics engines (the MuJoCo loop writes row i into its thread's model copy
-        before robot i steps; MuJoCo Warp keeps them as per-world model arrays). {} when disabled. The
-        arrays are kept and only the rows of robots drawn since the last call are rebuilt."""
+        before robot i steps; MuJoCo Warp keeps them as per-world model arrays). {} when
+        disabled. The arrays are kept and only the rows of robots drawn since the last call
+        are rebuilt."""
         if not self.cfg.enabled:
             return {}
         n = self.n
