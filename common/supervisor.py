@@ -51,11 +51,10 @@ class Profile:
         dup = {n for n in names if names.count(n) > 1}
         if dup:
             raise ConfigError(f"service: duplicate names {sorted(dup)}")
-        keys = {f.name for f in dataclasses.fields(Profile)}
-        clash = sorted(set(names) & keys)
+        clash = sorted(set(names) & PROFILE_KEYS)
         if clash:  # `--set NAME.KEY=VALUE` could not tell the service from the profile key
             raise ConfigError(f"service: names {clash} are profile keys; rename the service "
-                              f"(profile keys: {', '.join(sorted(keys))})")  # fmt: skip
+                              f"(profile keys: {', '.join(sorted(PROFILE_KEYS))})")  # fmt: skip
         for s in self.service:
             for dep in s.after:
                 if dep not in names:
@@ -93,6 +92,11 @@ class Profile:
         return merge(base, spec.config)
 
 
+#: the profile's own keys (`--set KEY=...` without a service name), which no service may be
+#: named
+PROFILE_KEYS: frozenset[str] = frozenset(f.name for f in dataclasses.fields(Profile))
+
+
 def load_profile(name_or_path: str, overrides: list[str] | None = None) -> Profile:
     path = Path(name_or_path)
     if not path.suffix:
@@ -123,10 +127,9 @@ def _override(data: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
             if not isinstance(cfg, dict):
                 raise ConfigError(f"--set {name}: expected {name}.KEY=VALUE")
             s["config"] = merge(s.get("config", {}), cfg)
-    fields = {f.name for f in dataclasses.fields(Profile)}
     for k in top:
-        if k not in fields:
-            keys, svcs = ", ".join(sorted(fields)), ", ".join(sorted(names))
+        if k not in PROFILE_KEYS:
+            keys, svcs = ", ".join(sorted(PROFILE_KEYS)), ", ".join(sorted(names))
             raise ConfigError(f"--set {k}...: neither a profile key ({keys}) nor a service "
                               f"of this profile ({svcs})")  # fmt: skip
     return merge({**data, "service": services}, top)

@@ -36,8 +36,6 @@ Velocity commands are ignored and counted (`velocity_ignored`): this backend doe
 
 from __future__ import annotations
 
-from typing import Any
-
 import mink
 import mujoco
 import numpy as np
@@ -135,7 +133,9 @@ class _TiltLimit(mink.Limit):
         self.cos_max = float(np.cos(max_tilt))
         self._jr = np.zeros((3, model.nv))
 
-    def compute_qp_inequalities(self, configuration: mink.Configuration, dt: float) -> Any:
+    def compute_qp_inequalities(
+        self, configuration: mink.Configuration, dt: float
+    ) -> mink.limits.Constraint:
         del dt
         d = configuration.data
         z = d.xmat[self.body].reshape(3, 3)[:, 2]
