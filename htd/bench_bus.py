@@ -20,9 +20,8 @@ echo forwards without reading a field, as a relay does.
 
 from __future__ import annotations
 
-import json
+import argparse
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -33,6 +32,7 @@ import zenoh
 
 from common.bus import BusConfig, ZenohBus, key_of
 from common.messages import Image, Topic
+from common.net import free_port
 from common.wire import Field, Message
 
 
@@ -62,12 +62,6 @@ CASES: Final = (
     ),
 )
 BLOCK = 1  # round trips per turn: raw, HTD and copy alternate message by message
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _spin(sub: Any) -> Any:
@@ -146,8 +140,8 @@ def _htd_block(pub: Any, sub: Any, msg: Message, n: int) -> list[float]:
 
 
 def run(round_trips: int = 2000, warmup: int = 200) -> dict[str, Any]:
-    rendezvous = f"tcp/127.0.0.1:{_free_port()}"
-    child = subprocess.Popen([sys.executable, "-m", "htd.bench_bus", "--echo", rendezvous])
+    rendezvous = f"tcp/127.0.0.1:{free_port()}"
+    child = subprocess.Popen([sys.executable, "-m", "htd.bench_bus", rendezvous])
     try:
         return _ping(BusConfig(rendezvous=rendezvous), round_trips, warmup)
     finally:
@@ -215,31 +209,13 @@ def _ping(cfg: BusConfig, round_trips: int, warmup: int) -> dict[str, Any]:
     return {"results": results}
 
 
-def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    ap = argparse.ArgumentParser(prog="htd bench bus")
-    ap.add_argument("--json", action="store_true")
-    ap.add_argument("--round-trips", type=int, default=2000)
-    args = ap.parse_args(argv)
-    as_json = args.json
-    out = run(args.round_trips)
-    if as_json:
-        print(json.dumps(out))
-    else:
-        for r in out["results"]:
-            print(
-                f"{r['payload_bytes']:>8d} B  raw p50 {r['raw_p50_us']:7.1f} us "
-                f"p99 {r['raw_p99_us']:7.1f}  htd p50 {r['htd_p50_us']:7.1f} us "
-                f"p99 {r['htd_p99_us']:7.1f}  ratio {r['p50_ratio']:.3f}  "
-                f"copy p50 {r['htd_copy_p50_us']:7.1f} us ratio {r['copy_p50_ratio']:.3f}  "
-                f"shm {r['shm']}"
-            )
-    return 0
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--round-trips", type=int, default=2000, help="per payload size")
 
 
-if __name__ == "__main__":
-    if len(sys.argv) == 3 and sys.argv[1] == "--echo":
-        echo(sys.argv[2])
-    else:
-        sys.exit(main(sys.argv[1:]))
+def bench(args: argparse.Namespace) -> dict[str, Any]:
+    return run(args.round_trips)
+
+
+if __name__ == "__main__":  # the echo process `run` starts: python -m htd.bench_bus RENDEZVOUS
+    echo(sys.argv[1])

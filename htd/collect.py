@@ -28,7 +28,13 @@ from typing import Any
 from common.bus import ZenohBus
 from common.config import ConfigError, merge, parse_overrides
 from common.messages import EPISODE, EpisodeEvent
-from common.supervisor import Profile, Supervisor, check_service_configs, load_profile
+from common.supervisor import (
+    PROFILE_KEYS,
+    Profile,
+    Supervisor,
+    check_service_configs,
+    load_profile,
+)
 from common.wire import text
 
 
@@ -83,8 +89,11 @@ def build_profile(
     episodes: int = 0,
 ) -> Profile:
     """The collect profile with the run's task, seed, output folder and episode count
-    (`episodes` = 0: the sim never holds)."""
-    base = load_profile(profile)
+    (`episodes` = 0: the sim never holds). `overrides` on the profile's own keys (e.g.
+    `bus.rendezvous=...`, from `--bus`) go to the profile, the others to its services."""
+    mine = [o for o in overrides if o.split("=", 1)[0].split(".", 1)[0] in PROFILE_KEYS]
+    overrides = [o for o in overrides if o not in mine]
+    base = load_profile(profile, overrides=mine)
     names = {s.name for s in base.service}
     defaults: dict[str, dict[str, Any]] = {
         "sim": {"task": task, "seed": seed, "episodes": episodes},

@@ -37,6 +37,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
+from common.config import ConfigError
 from training.models.config import PRESETS
 
 # The paper's Insert-T success rates on the real robot (its comparison table).
@@ -179,7 +180,7 @@ def collect(args: argparse.Namespace, out: Path, state: State) -> None:
               "--out", str(rec), "--seed", str(seeds[0]))  # fmt: skip
     if seeds != list(range(seeds[0], seeds[0] + len(seeds))):  # gaps: the sim's seed list
         cmd += ["--set", f"sim.seeds=[{','.join(map(str, seeds))}]"]
-    cmd += sum((["--set", s] for s in args.collect_set), [])
+    cmd += _bus_args(args) + sum((["--set", s] for s in args.collect_set), [])
     _run(state, "collect", cmd)
 
 
@@ -287,8 +288,16 @@ def _eval(args: argparse.Namespace, out: Path, state: State, preset: str, dest: 
           seeds: list[int], bus: list[str], log: Path | None) -> None:  # fmt: skip
     cmd = htd("eval", "--task", args.task, "--checkpoint", str(out / "runs" / preset / "latest"),
               "--episodes", str(len(seeds)), "--seeds", *map(str, seeds), "--json",
+              *_bus_args(args),
               *sum((["--set", s] for s in [*args.eval_set, *bus]), []))  # fmt: skip
     _run(state, f"eval/{preset}", cmd, stdout=dest, log=log)
+
+
+def _bus_args(args: argparse.Namespace) -> list[str]:
+    """`--bus`/`--robot` of `htd results`, passed on to collect and eval (with
+    --eval-jobs > 1 each eval's own rendezvous comes after them, so it wins)."""
+    robot = ["--robot", args.robot] if getattr(args, "robot", None) else []
+    return robot + sum((["--bus", b] for b in getattr(args, "bus", None) or []), [])
 
 
 def data_summary(rec: Path) -> dict[str, Any]:
@@ -413,8 +422,9 @@ def _in_parallel(jobs: int, calls: list[tuple[Any, tuple[Any, ...]]]) -> None:
             raise
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="htd results", description=__doc__.split("\n")[0])
+def add_args(ap: argparse.ArgumentParser) -> None:
+    """The `htd results` options (the bus options, passed on to collect and eval, are
+    added by `htd`)."""
     ap.add_argument("--out", required=True, help="folder for recordings, runs, eval JSON, state")
     ap.add_argument("--task", default="insert_t")
     ap.add_argument("--demos", type=int, default=40, help="episodes to collect")
@@ -449,10 +459,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--doc", default="docs/results.md", help="where the table is written")
     ap.add_argument("--stages", nargs="+", default=["collect", "train", "eval", "report"],
                     choices=("collect", "train", "eval", "report"))  # fmt: skip
-    args = ap.parse_args(argv)
+
+
+def main(args: argparse.Namespace) -> int:
+    """`htd results`: the stages asked (`--stages`), each resumed where it stopped."""
     for name in ("jobs", "eval_jobs", "eval_episodes"):
         if getattr(args, name) < 1:
-            ap.error(f"--{name.replace('_', '-')}: {getattr(args, name)}; must be at least 1")
+            flag = f"--{name.replace('_', '-')}"
+            raise ConfigError(f"{flag}: {getattr(args, name)}; must be at least 1")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     state = State(out)
@@ -472,6 +486,3 @@ def main(argv: list[str] | None = None) -> int:
         print(text)
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -71,19 +71,45 @@ def format_message(key: str, msg: Message, full: bool = False) -> str:
     return "\n".join(lines)
 
 
+def silence_timeout(timeout: float | None, duration: float | None) -> float:
+    """How long `echo` and `hz` wait for a first message before giving up [s]: `timeout`,
+    else the whole `duration`, else 10 s; 0 waits for ever."""
+    if timeout is not None:
+        return timeout if timeout > 0 else float("inf")
+    return duration if duration else 10.0
+
+
+def _silent(cmd: str, key: str, waited: float) -> None:
+    print(f"htd {cmd}: nothing published on {key} in {waited:g} s (is its publisher up, on "
+          "this bus? `htd ps`, --bus rendezvous=...)", file=sys.stderr)  # fmt: skip
+
+
 def echo(
-    bus_cfg: BusConfig, key: str, count: int | None, duration: float | None, full: bool
+    bus_cfg: BusConfig,
+    key: str,
+    count: int | None,
+    duration: float | None,
+    full: bool,
+    timeout: float | None = None,
 ) -> int:
+    """Print each message on `key` until `count` of them, `duration` [s] or Ctrl-C; 1 when
+    nothing came in the first `silence_timeout(timeout, duration)` seconds."""
     import services.demo.service  # noqa: F401  (registers the demo message types)
 
     stop = _stopper()
     n = 0
-    t_end = time.monotonic() + duration if duration else float("inf")
+    t0 = time.monotonic()
+    t_end = t0 + duration if duration else float("inf")
+    wait = silence_timeout(timeout, duration)
+    full_key = f"htd/{bus_cfg.robot}/{key}"
     with ZenohBus(bus_cfg) as bus:
-        sub = bus.raw_subscriber(f"htd/{bus_cfg.robot}/{key}")
+        sub = bus.raw_subscriber(full_key)
         while not stop[0] and time.monotonic() < t_end and (count is None or n < count):
             got = sub.try_recv()
             if got is None:
+                if n == 0 and time.monotonic() - t0 >= wait:
+                    _silent("echo", full_key, wait)
+                    return 1
                 time.sleep(0.002)
                 continue
             suffix, data = got
@@ -94,6 +120,9 @@ def echo(
                 continue
             print(format_message(suffix, msg, full), flush=True)
             n += 1
+    if n == 0 and not stop[0]:
+        _silent("echo", full_key, time.monotonic() - t0)
+        return 1
     return 0
 
 
@@ -123,11 +152,13 @@ class KeyStats:
         self.ages.append(t - wall_ns / 1e9)
 
     def report(self, window: float) -> dict[str, Any]:
+        """Rate, jitter and age over the window (jitter None under 2 arrivals, age None
+        without one), and the counts so far."""
         dt = np.diff(self.arrivals) if len(self.arrivals) > 1 else np.zeros(0)
         out = {
             "rate_hz": len(self.arrivals) / window,
-            "jitter_ms": float(dt.std() * 1e3) if dt.size else float("nan"),
-            "age_ms": float(np.mean(self.ages) * 1e3) if self.ages else float("nan"),
+            "jitter_ms": float(dt.std() * 1e3) if dt.size else None,
+            "age_ms": float(np.mean(self.ages) * 1e3) if self.ages else None,
             "dropped": self.dropped,
             "bad": self.bad,
         }
@@ -136,9 +167,30 @@ class KeyStats:
         return out
 
 
-def hz(bus_cfg: BusConfig, keys: list[str], window: float, duration: float | None) -> int:
+def _ms(value: float | None) -> str:
+    return f"{value:6.2f} ms" if value is not None else "     - ms"
+
+
+def hz_line(key: str, r: dict[str, Any]) -> str:
+    """One report line of `hz` ("-" for a jitter or age the window could not measure)."""
+    return (f"{key:24s} {r['rate_hz']:8.1f} Hz  jitter {_ms(r['jitter_ms'])}  "
+            f"age {_ms(r['age_ms'])}  dropped {r['dropped']}  bad {r['bad']}")  # fmt: skip
+
+
+def hz(
+    bus_cfg: BusConfig,
+    keys: list[str],
+    window: float,
+    duration: float | None,
+    timeout: float | None = None,
+) -> int:
+    """Report each key's rate every `window` [s] until `duration` or Ctrl-C; 1 (and no
+    further reports) when a key has had no message in the first
+    `silence_timeout(timeout, duration)` seconds."""
     stop = _stopper()
-    t_end = time.monotonic() + duration if duration else float("inf")
+    t0 = time.monotonic()
+    t_end = t0 + duration if duration else float("inf")
+    wait = silence_timeout(timeout, duration)
     stats = {k: KeyStats() for k in keys}
     with ZenohBus(bus_cfg) as bus:
         subs = {k: bus.raw_subscriber(f"htd/{bus_cfg.robot}/{k}") for k in keys}
@@ -149,18 +201,21 @@ def hz(bus_cfg: BusConfig, keys: list[str], window: float, duration: float | Non
                 while (got := sub.try_recv()) is not None:
                     stats[k].add(time.time(), got[1])
                     idle = False
+            silent = [k for k, s in stats.items() if s.total == 0]
+            if silent and time.monotonic() - t0 >= wait:
+                for k in silent:
+                    _silent("hz", f"htd/{bus_cfg.robot}/{k}", wait)
+                return 1
             if time.monotonic() >= next_report:
                 next_report += window
                 for k, s in stats.items():
-                    r = s.report(window)
-                    print(
-                        f"{k:24s} {r['rate_hz']:8.1f} Hz  jitter {r['jitter_ms']:6.2f} ms  "
-                        f"age {r['age_ms']:6.2f} ms  dropped {r['dropped']}  bad {r['bad']}",
-                        flush=True,
-                    )
+                    print(hz_line(k, s.report(window)), flush=True)
             if idle:
                 time.sleep(0.0005)
-    return 0
+    silent = [k for k, s in stats.items() if s.total == 0]
+    for k in silent:
+        _silent("hz", f"htd/{bus_cfg.robot}/{k}", time.monotonic() - t0)
+    return 1 if silent and not stop[0] else 0
 
 
 def ps_snapshot(bus: ZenohBus, wait: float) -> dict[str, dict[str, Any]]:

@@ -101,38 +101,16 @@ def run() -> dict[str, Any]:
     }
 
 
-def bench_main(json: bool) -> int:
-    """Runs the benchmark; prints one JSON object (json=True) or one line per model."""
+def add_args(p: argparse.ArgumentParser) -> None:
+    """No options (threads: HTD_BENCH_THREADS, HTD_BENCH_INFER_THREADS)."""
+
+
+def bench(args: argparse.Namespace) -> dict[str, Any]:
+    """`run()` with the training loop's logging quieted and torch's thread count restored."""
     logging.getLogger("htd.train").setLevel(logging.WARNING)
     logging.getLogger("training.episodes").setLevel(logging.WARNING)
     prev = torch.get_num_threads()
     try:
-        result = run()
+        return run()
     finally:
         torch.set_num_threads(prev)
-    if json:
-        print(json_mod.dumps(result))
-    else:
-        for r in result["models"]:
-            print(
-                f"{r['model']:>5}: {r['params_m']:.2f} M params, "
-                f"{r['samples_per_s']:.1f} samples/s (batch {BATCH}), "
-                f"data wait {100 * r['data_wait_frac']:.1f}%, infer p50 "
-                f"{r['infer_ms_p50']:.1f} ms p99 {r['infer_ms_p99']:.1f} ms"
-            )
-        print(
-            f"({result['threads']} training threads, {result['infer_threads']} inference "
-            f"thread(s), {result['wall_s']} s)"
-        )
-    return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of `htd bench train [--json]`."""
-    ap = argparse.ArgumentParser(prog="htd bench train")
-    ap.add_argument("--json", action="store_true", help="print one JSON object")
-    return bench_main(ap.parse_args(argv).json)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -1,29 +1,28 @@
-"""`htd train ...`: train a preset, make a synthetic dataset, or export to LeRobot.
+"""`htd train ...`: train a preset, make a synthetic dataset, export to LeRobot, train the LBC.
 
     htd train --preset htd --data DIR --out RUN --steps N [--config run.toml] [--set k=v ...]
     htd train --out RUN --data DIR --resume latest        # continue a run
     htd train synth --out DIR [--episodes 8 --seconds 10]  # episodes at the sim's rates
     htd train export-lerobot --data DIR --out DIR [--preset htd --set model.image_hw=[64,80]]
+    htd train lbc --stage teacher --out runs/t ...         # the LBC (training/lbc/cli.py)
 
-Multi-GPU: `torchrun --nproc_per_node N -m training.cli --preset htd ...` (same flags).
-Precedence: TOML file < flags < --set. `htd.cli` calls `train_main(argv)`.
+Multi-GPU: `torchrun --nproc_per_node N -m htd.cli train --preset htd ...` (same flags).
+Precedence: TOML file < flags < --set. `htd.cli` builds the parser with `add_args`.
 """
 
 from __future__ import annotations
 
 import argparse
-import logging
-import sys
-from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 from common.config import ConfigError, from_dict, load_toml, merge, parse_overrides
 
-EXIT_CONFIG = 2
 
+def add_args(p: argparse.ArgumentParser) -> None:
+    """The `htd train` options, and its subcommands synth, export-lerobot and lbc."""
+    from training.lbc import cli as lbc_cli
 
-def _train_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="htd train", description="train a policy preset")
     p.add_argument(
         "--preset", help="act, act_touch, htd_no_touch_td, htd_no_td, htd_dream_raw, htd"
     )
@@ -35,13 +34,31 @@ def _train_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="TOML file with TrainConfig keys ([model] for the model)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override, e.g. --set lr=3e-4 --set model.horizon=30")  # fmt: skip
-    return p
+    sub = p.add_subparsers(dest="train_cmd", title="other subcommands (without one: train)")
+    s = sub.add_parser("synth", help="write synthetic episodes at the sim's rates")
+    s.add_argument("--out", required=True)
+    s.add_argument("--episodes", type=int, default=8)
+    s.add_argument("--seconds", type=float, default=10.0)
+    s.add_argument("--camera-hw", type=int, nargs=2, default=(60, 80), metavar=("H", "W"))
+    s.set_defaults(func=_synth)
+    e = sub.add_parser("export-lerobot", help="export episodes to a LeRobot dataset (v3.0)")
+    e.add_argument("--data", required=True, help="folder of episode .mcap files")
+    e.add_argument("--out", required=True, help="new LeRobot dataset folder")
+    e.add_argument("--preset", default="htd", help="its image size and cameras are used")
+    e.add_argument("--task", default="", help="task text (default: each episode's task)")
+    e.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    e.set_defaults(func=_export)
+    lbc = sub.add_parser("lbc", help="train the LBC teacher (PPO) or student (DAgger)",
+                         description=lbc_cli.__doc__,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    lbc_cli.add_args(lbc)
+    lbc.set_defaults(func=lbc_cli.main)
 
 
-def parse_train_config(argv: Sequence[str]) -> Any:
+def train_config(args: argparse.Namespace) -> Any:
+    """The TrainConfig of `htd train`'s options (TOML < flags < --set); raises ConfigError."""
     from training.config import TrainConfig
 
-    args = _train_parser().parse_args(argv)
     data: dict[str, Any] = load_toml(args.config) if args.config else {}
     flags = ("preset", "data", "out", "steps", "batch_size", "resume")
     data = merge(data, {k: getattr(args, k) for k in flags if getattr(args, k) is not None})
@@ -52,45 +69,44 @@ def parse_train_config(argv: Sequence[str]) -> Any:
     return cfg
 
 
-def _synth(argv: Sequence[str]) -> int:
+def episode_files(data: str) -> list[Path]:
+    """The .mcap files under `data` (`find_episodes`); a missing folder or one without
+    episodes raises ConfigError."""
+    from training.episodes import find_episodes
+
+    if not Path(data).exists():
+        raise ConfigError(f"--data {data}: no such file or folder")
+    try:
+        return find_episodes(data)
+    except FileNotFoundError as e:
+        raise ConfigError(f"--data {data}: no .mcap episodes there") from e
+
+
+def main(args: argparse.Namespace) -> int:
+    """`htd train` without a subcommand: train the preset."""
+    cfg = train_config(args)
+    episode_files(cfg.data)
+    from training.train import train
+
+    train(cfg)
+    return 0
+
+
+def _synth(a: argparse.Namespace) -> int:
     from training.synthetic import write_synthetic_dataset
 
-    p = argparse.ArgumentParser(prog="htd train synth", description="write synthetic episodes")
-    p.add_argument("--out", required=True)
-    p.add_argument("--episodes", type=int, default=8)
-    p.add_argument("--seconds", type=float, default=10.0)
-    p.add_argument("--camera-hw", type=int, nargs=2, default=(60, 80), metavar=("H", "W"))
-    a = p.parse_args(argv)
     files = write_synthetic_dataset(a.out, a.episodes, a.seconds, camera_hw=tuple(a.camera_hw))
     print(f"wrote {len(files)} episodes to {a.out}")
     return 0
 
 
-def _export(argv: Sequence[str]) -> int:
-    from training.lerobot_export import export_main
+def _export(a: argparse.Namespace) -> int:
+    from training.config import TrainConfig
+    from training.lerobot_export import export_lerobot
 
-    return export_main(argv)
-
-
-def train_main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of `htd train ...`; returns the exit code (2 for a config error)."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    try:
-        if argv and argv[0] == "synth":
-            return _synth(argv[1:])
-        if argv and argv[0] == "export-lerobot":
-            return _export(argv[1:])
-        cfg = parse_train_config(argv)
-        from training.train import train
-
-        train(cfg)
-        return 0
-    except ConfigError as e:
-        print(f"htd train: config error: {e}", file=sys.stderr)
-        return EXIT_CONFIG
-
-
-if __name__ == "__main__":
-    sys.exit(train_main())
+    over = parse_overrides(a.set)
+    cfg = from_dict(TrainConfig, {**over, "preset": a.preset, "data": a.data, "out": a.out})
+    files = episode_files(a.data)
+    info = export_lerobot(files, Path(a.out), cfg.model_config(), cfg.rate_hz, a.task)
+    print(f"wrote {info['total_episodes']} episodes, {info['total_frames']} frames to {a.out}")
+    return 0

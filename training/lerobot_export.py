@@ -21,7 +21,6 @@ Needs pyarrow (pip install pyarrow==26.0.1).
 
 from __future__ import annotations
 
-import argparse
 import io
 import json
 import logging
@@ -195,23 +194,3 @@ def _stats(x: np.ndarray) -> dict[str, Any]:
         "max": x.max(0).tolist(),
         "count": [len(x)],
     }
-
-
-def export_main(argv: Sequence[str]) -> int:
-    from common.config import from_dict, parse_overrides
-    from training.config import TrainConfig
-
-    p = argparse.ArgumentParser(prog="htd train export-lerobot")
-    p.add_argument("--data", required=True, help="folder of episode .mcap files")
-    p.add_argument("--out", required=True, help="new LeRobot dataset folder")
-    p.add_argument("--preset", default="htd", help="its image size and cameras are used")
-    p.add_argument("--task", default="", help="task text (default: each episode's task)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    a = p.parse_args(argv)
-    over = parse_overrides(a.set)
-    cfg = from_dict(TrainConfig, {**over, "preset": a.preset, "data": a.data, "out": a.out})
-    info = export_lerobot(
-        find_episodes(a.data), Path(a.out), cfg.model_config(), cfg.rate_hz, a.task
-    )
-    print(f"wrote {info['total_episodes']} episodes, {info['total_frames']} frames to {a.out}")
-    return 0

@@ -1,6 +1,6 @@
 """Benchmark of the upper-body IK: random reachable wrist targets, one tick from nominal.
 
-    python -m services.ik.bench --json
+    htd bench ik --json [-n 500 --seed 0]
 
 Targets: forward kinematics of random arm configurations, `n` per arm (both arms get a
 target in each sample and are solved together, as the service does). A configuration is
@@ -21,7 +21,6 @@ back, or the other elbow branch).
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from typing import Any
 
@@ -123,19 +122,10 @@ def run_bench(n: int = 500, n_full: int = 100, seed: int = 0) -> dict[str, Any]:
     }
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description="Benchmark the HTD upper-body IK.")
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("-n", type=int, default=500, help="targets per arm")
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
-    result = run_bench(args.n, seed=args.seed)
-    if args.json:
-        print(json.dumps(result))
-        return
-    for key, value in result.items():
-        print(f"{key:>24}: {value}")
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("-n", type=int, default=500, help="targets per arm")
+    p.add_argument("--seed", type=int, default=0)
 
 
-if __name__ == "__main__":
-    main()
+def bench(args: argparse.Namespace) -> dict[str, Any]:
+    return run_bench(args.n, seed=args.seed)

@@ -1,4 +1,4 @@
-"""LBC tracking benchmark: `python -m services.lbc.bench --json [--backend model|rl] [--ranges]`.
+"""LBC tracking benchmark: `htd bench lbc --json [--backend model|rl] [--ranges]`.
 
 Several free-base robots (Physics instances, split over worker processes) run the LBC at
 50 Hz over 200 Hz physics for a fixed number of steps. Commands are drawn uniformly from the
@@ -15,7 +15,6 @@ stance degrades as feet slip), so 20 s episodes hide most of them (docs/lbc.md).
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
 import time
 from typing import Any, NamedTuple
@@ -211,47 +210,46 @@ def run_bench(
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m services.lbc.bench", description=__doc__)
-    ap.add_argument("--backend", choices=("model", "rl"), default="model")
-    ap.add_argument("--checkpoint", default="")
-    ap.add_argument("--envs", type=int, default=8)
-    ap.add_argument(
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", choices=("model", "rl"), default="model")
+    p.add_argument("--checkpoint", default="")
+    p.add_argument("--envs", type=int, default=8)
+    p.add_argument(
         "--steps",
         type=int,
         default=4000,
         help="50 Hz steps per robot (80 s: falls build up over long episodes)",
     )
-    ap.add_argument("--resample-s", type=float, default=4.0)
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--velocity", choices=("sample", "zero"), default="sample")
-    ap.add_argument("--arm-fraction", type=float, default=0.25)
-    ap.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
-                    help="a model backend setting (ModelBackendConfig), e.g. yaw_rate=1.5; "
-                    "repeatable (as `htd up ... --set lbc.model.KEY=VALUE`)")  # fmt: skip
-    ap.add_argument("--json", action="store_true", help="print one JSON object")
-    ap.add_argument("--ranges", action="store_true", help="add the stable-range sweep")
-    ap.add_argument("--range-step-h", type=float, default=0.025, help="[m]")
-    ap.add_argument("--range-step-angle", type=float, default=0.05, help="[rad]")
-    ap.add_argument("--range-hold-s", type=float, default=2.0, help="each value held [s]")
-    ap.add_argument("--range-window-s", type=float, default=1.0, help="error window [s]")
-    ap.add_argument("--range-tol-h", type=float, default=0.03, help="[m]")
-    ap.add_argument("--range-tol-angle", type=float, default=0.1, help="[rad]")
-    a = ap.parse_args(argv)
+    p.add_argument("--resample-s", type=float, default=4.0)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--velocity", choices=("sample", "zero"), default="sample")
+    p.add_argument("--arm-fraction", type=float, default=0.25)
+    p.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
+                   help="a model backend setting (ModelBackendConfig), e.g. yaw_rate=1.5; "
+                   "repeatable (as `htd up ... --set lbc.model.KEY=VALUE`)")  # fmt: skip
+    p.add_argument("--ranges", action="store_true", help="add the stable-range sweep")
+    p.add_argument("--range-step-h", type=float, default=0.025, help="[m]")
+    p.add_argument("--range-step-angle", type=float, default=0.05, help="[rad]")
+    p.add_argument("--range-hold-s", type=float, default=2.0, help="each value held [s]")
+    p.add_argument("--range-window-s", type=float, default=1.0, help="error window [s]")
+    p.add_argument("--range-tol-h", type=float, default=0.03, help="[m]")
+    p.add_argument("--range-tol-angle", type=float, default=0.1, help="[rad]")
+
+
+def bench(a: argparse.Namespace) -> dict[str, Any]:
+    """`run_bench` (and with --ranges `sweep_ranges`) of the options; a wrong option
+    raises ConfigError before anything runs."""
     if a.backend == "rl" and not a.checkpoint:
-        ap.error("--backend rl needs --checkpoint DIR")
+        raise ConfigError("--backend rl needs --checkpoint DIR")
     for name in ("range_step_h", "range_step_angle", "range_tol_h", "range_tol_angle"):
         if getattr(a, name) <= 0:
-            ap.error(f"--{name.replace('_', '-')}: {getattr(a, name)}; must be > 0")
+            raise ConfigError(f"--{name.replace('_', '-')}: {getattr(a, name)}; must be > 0")
     if not 0.02 <= a.range_window_s <= a.range_hold_s:
-        ap.error(f"--range-window-s: {a.range_window_s}; must be in [0.02, --range-hold-s "
-                 f"= {a.range_hold_s}] (one 50 Hz tick at least)")  # fmt: skip
-    try:
-        model = parse_overrides(a.model)
-        model_config(model)
-    except ConfigError as e:
-        ap.error(str(e))
+        raise ConfigError(f"--range-window-s: {a.range_window_s}; must be in [0.02, "
+                          f"--range-hold-s = {a.range_hold_s}] (one 50 Hz tick at least)")  # fmt: skip
+    model = parse_overrides(a.model)
+    model_config(model)
     res = run_bench(a.backend, a.envs, a.steps, a.resample_s, a.seed, a.workers, a.checkpoint,
                     a.velocity, a.arm_fraction, model)  # fmt: skip
     if a.ranges:
@@ -262,13 +260,4 @@ def main(argv: list[str] | None = None) -> int:
                             hold_s=a.range_hold_s, window_s=a.range_window_s,
                             tol_h=a.range_tol_h, tol_angle=a.range_tol_angle,
                             model=model)  # fmt: skip
-    if a.json:
-        print(json.dumps(res))
-    else:
-        for k, v in res.items():
-            print(f"{k:>10}: {v}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    return res

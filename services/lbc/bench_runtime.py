@@ -1,6 +1,6 @@
 """Student-policy latency at batch 1: PyTorch (as `rl.RLBackend.act` runs it) vs ONNX Runtime.
 
-`python -m services.lbc.bench_runtime --json [--checkpoint DIR --runs 5 --calls 2000]`
+`htd bench lbc-runtime --json [--checkpoint DIR --runs 5 --calls 2000]`
 
 Times one call per 50 Hz tick, observation (1, 160) float32 in, (15,) float64 out, on one
 thread: torch with `torch.set_num_threads(1)` under `inference_mode` (what rl.py does) and
@@ -19,7 +19,6 @@ Without `policy.onnx` in the checkpoint "onnxruntime" is null.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from collections.abc import Callable
 from typing import Any
@@ -125,23 +124,12 @@ def run_bench(checkpoint: str = DEFAULT_CHECKPOINT, runs: int = 5, calls: int = 
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m services.lbc.bench_runtime",
-                                 description=__doc__)  # fmt: skip
-    ap.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT)
-    ap.add_argument("--runs", type=int, default=5)
-    ap.add_argument("--calls", type=int, default=2000, help="calls per runtime and round")
-    ap.add_argument("--block", type=int, default=100, help="calls before the next runtime")
-    ap.add_argument("--json", action="store_true", help="print one JSON object")
-    a = ap.parse_args(argv)
-    res = run_bench(a.checkpoint, a.runs, a.calls, a.block)
-    if a.json:
-        print(json.dumps(res))
-    else:
-        for k, v in res.items():
-            print(f"{k:>22}: {v}")
-    return 0
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT)
+    p.add_argument("--runs", type=int, default=5)
+    p.add_argument("--calls", type=int, default=2000, help="calls per runtime and round")
+    p.add_argument("--block", type=int, default=100, help="calls before the next runtime")
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
+def bench(a: argparse.Namespace) -> dict[str, Any]:
+    return run_bench(a.checkpoint, a.runs, a.calls, a.block)

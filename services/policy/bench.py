@@ -1,4 +1,4 @@
-"""`htd bench hotswap` / `python -m services.policy.bench --json`: hot swaps under load.
+"""`htd bench hotswap --json [--tiny --swaps 10]`: hot swaps under load.
 
 The policy service runs as its own process in realtime, on a bus of its own (a fresh
 rendezvous port). This process plays the sim: it publishes synthetic observations at the
@@ -23,7 +23,6 @@ import argparse
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -37,18 +36,13 @@ import numpy as np
 from common import messages as m
 from common.bus import BusConfig, ZenohBus
 from common.clock import RateClock, Schedule
+from common.net import free_port
 from common.wire import text
 
 from .synthetic import observation_messages, random_checkpoint
 
 STATE_TOPICS = (m.JOINTS, m.BASE, m.TACTILE_LEFT, m.TACTILE_RIGHT, m.HAND_FORCE_LEFT,
                 m.HAND_FORCE_RIGHT)  # fmt: skip
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def make_checkpoints(folder: Path, preset_name: str, tiny: bool) -> dict[str, Path]:
@@ -130,7 +124,7 @@ def run_bench(preset_name: str = "htd", tiny: bool = False, swaps: int = 10,
               settle_s: float = 1.0, camera_hw: tuple[int, int] = (120, 160),
               threads: int = 1, baseline_s: float = 5.0) -> dict[str, Any]:  # fmt: skip
     tmp = Path(tempfile.mkdtemp(prefix="htd-hotswap-"))
-    bus_cfg = BusConfig(rendezvous=f"tcp/127.0.0.1:{_free_port()}")
+    bus_cfg = BusConfig(rendezvous=f"tcp/127.0.0.1:{free_port()}")
     proc = None
     try:
         ck = make_checkpoints(tmp, preset_name, tiny)
@@ -242,23 +236,18 @@ def _report(chunk_ns: list[int], swaps: int, ok_ms: list[float], bad_ms: list[fl
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="htd bench hotswap", description=__doc__.split("\n")[0])
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="htd")
     p.add_argument("--tiny", action="store_true", help="the test-sized model")
     p.add_argument("--swaps", type=int, default=10)
     p.add_argument("--settle-s", type=float, default=1.0, help="pause after each swap [s]")
     p.add_argument("--threads", type=int, default=1, help="the service's torch threads")
-    a = p.parse_args(argv)
-    r = run_bench(a.preset, a.tiny, a.swaps, a.settle_s, threads=a.threads)
-    if a.json:
-        print(json.dumps(r))
-    else:
-        for k, v in r.items():
-            print(f"{k:>24}: {v}")
-    return 0 if r["missed_ticks"] == 0 and r["bad_refused"] == (a.swaps + 1) // 3 else 1
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+def bench(a: argparse.Namespace) -> dict[str, Any]:
+    return run_bench(a.preset, a.tiny, a.swaps, a.settle_s, threads=a.threads)
+
+
+def passed(r: dict[str, Any]) -> bool:
+    """Exit 0 only when no tick was missed and every corrupt checkpoint was refused."""
+    return bool(r["missed_ticks"] == 0 and r["bad_refused"] == (r["swaps"] + 1) // 3)

@@ -1,6 +1,6 @@
 """Recorder benchmark: another process publishes a robot's load, this one records it.
 
-    python -m services.recorder.bench --json [--duration 10] [--out DIR]
+    htd bench recorder --json [--duration 10] [--out DIR]
 
 Load (per second): 4 cameras 160x120 RGB at 30 Hz (random pixels: the worst case for
 compression), both hands' tactile (1062 taxels) and hand forces at 50 Hz, joint and base
@@ -25,6 +25,7 @@ import numpy as np
 
 from common import messages as m
 from common.bus import BusConfig, ZenohBus
+from common.net import free_port
 from common.robot import N_TAXELS
 
 TOKEN = "recorder-bench"
@@ -94,14 +95,14 @@ def run(duration: float, out: Path) -> dict[str, Any]:
     from .recorder import Recorder
     from .service import RecorderConfig, RemoteRawInput, drain
 
-    bus_cfg = BusConfig(rendezvous=f"tcp/127.0.0.1:{_free_port()}")
+    bus_cfg = BusConfig(rendezvous=f"tcp/127.0.0.1:{free_port()}")
     cfg = RecorderConfig(bus=bus_cfg, out_dir=str(out))
     rec = Recorder(cfg)
     with ZenohBus(bus_cfg) as bus:
         sub = RemoteRawInput(bus, cfg.key_expr(), cfg.depth)
         bus.declare_token(TOKEN)
-        argv = [sys.executable, "-m", "services.recorder.bench", "--publish", bus_cfg.rendezvous]
-        pub = subprocess.Popen([*argv, "--duration", str(duration)], stdout=subprocess.PIPE)
+        argv = [sys.executable, "-m", "services.recorder.bench", bus_cfg.rendezvous, str(duration)]
+        pub = subprocess.Popen(argv, stdout=subprocess.PIPE)
         cpu0 = _cpu_s()
         while pub.poll() is None:
             if drain(sub, rec) == 0:
@@ -139,34 +140,20 @@ def _cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--duration", type=float, default=10.0, help="publishing time [s]")
+    p.add_argument("--out", default=None, help="keep the recording here (default: a temp dir)")
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--json", action="store_true")
-    ap.add_argument("--duration", type=float, default=10.0, help="publishing time [s]")
-    ap.add_argument("--out", default=None, help="keep the recording here (default: a temp dir)")
-    ap.add_argument("--publish", metavar="RENDEZVOUS", help=argparse.SUPPRESS)
-    args = ap.parse_args(argv)
-    if args.publish:
-        sent = publish_load(BusConfig(rendezvous=args.publish), args.duration)
-        print(json.dumps(sent))
-        return 0
+def bench(args: argparse.Namespace) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
-        res = run(args.duration, Path(args.out or tmp))
-    if args.json:
-        print(json.dumps(res))
-    else:
-        for k, v in res.items():
-            print(f"{k:18s} {v}")
-    return 0 if res["error"] is None and res["lost"] == 0 else 1
+        return run(args.duration, Path(args.out or tmp))
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+def passed(result: dict[str, Any]) -> bool:
+    """Exit 0 only when nothing was lost and no write failed."""
+    return result["error"] is None and result["lost"] == 0
+
+
+if __name__ == "__main__":  # the publisher `run` starts: python -m ... RENDEZVOUS DURATION
+    print(json.dumps(publish_load(BusConfig(rendezvous=sys.argv[1]), float(sys.argv[2]))))

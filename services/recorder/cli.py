@@ -1,20 +1,18 @@
 """`htd record`: record the bus in this process, printing drops as they happen.
 
-htd record --out recordings --exclude 'ack/**' --duration 60
-python -m services.recorder.cli --out recordings     (the same, standalone)
+htd record --out recordings --exclude 'ack/**' --duration 60 [--bus rendezvous=...]
 """
 
 from __future__ import annotations
 
 import argparse
-import logging
 import signal
 import sys
 import time
 from collections.abc import Sequence
-from typing import Any
 
 from common.bus import BusConfig, ZenohBus
+from common.cli import bus_config
 from common.config import ConfigError
 
 from .recorder import Recorder
@@ -112,8 +110,8 @@ class _Live:
             self._gaps[key] = ks.gaps
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """The `htd record` options (bus options are the CLI's own --robot/--bus)."""
+def add_args(p: argparse.ArgumentParser) -> None:
+    """The `htd record` options (the bus options, --robot/--bus, are added by `htd`)."""
     p.add_argument("--out", default="recordings", help="output directory")
     p.add_argument("--include", action="append", metavar="KEYEXPR", help="e.g. 'camera/*'")
     p.add_argument("--exclude", action="append", metavar="KEYEXPR", help="e.g. 'ack/**'")
@@ -125,9 +123,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-foxglove", action="store_true", help="no standard-schema copies")
 
 
-def run_args(args: argparse.Namespace, bus_cfg: BusConfig) -> int:
+def main(args: argparse.Namespace) -> int:
+    """`htd record`: record_main with the options of `add_args`."""
     return record_main(
-        bus_cfg,
+        bus_config(args),
         args.out,
         args.include or ("**",),
         args.exclude or (),
@@ -139,21 +138,3 @@ def run_args(args: argparse.Namespace, bus_cfg: BusConfig) -> int:
         foxglove_images=not args.no_foxglove,
         foxglove_state=not args.no_foxglove,
     )
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m services.recorder.cli", description=__doc__)
-    add_arguments(ap)
-    ap.add_argument("--rendezvous", default=None, help="bus rendezvous endpoint")
-    args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    bus: dict[str, Any] = {"rendezvous": args.rendezvous} if args.rendezvous else {}
-    try:
-        return run_args(args, BusConfig(**bus))
-    except ConfigError as e:
-        print(f"htd record: config error: {e}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,6 +1,6 @@
 """Benchmark of DexPilot hand retargeting on the project's synthetic keypoint sequences.
 
-    python -m services.retarget.bench --json
+    htd bench retarget --json
 
 For each hand and each shape of `keypoints.named_poses` (open, fist, pinch, each finger
 alone): 25 frames moving from the open hand to the shape, 25 frames holding it, solved frame
@@ -20,7 +20,6 @@ the filtered targets go through the sim's hand model (MuJoCo `hand_spec`, mj_kin
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from typing import Any
 
@@ -103,17 +102,9 @@ def run_bench(frames: int = 25, hold: int = 25, alpha: float = 0.2) -> dict[str,
     }
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description="Benchmark the HTD hand retargeting.")
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-    args = parser.parse_args(argv)
-    result = run_bench()
-    if args.json:
-        print(json.dumps(result))
-        return
-    for key, value in result.items():
-        print(f"{key:>24}: {value}")
+def add_args(p: argparse.ArgumentParser) -> None:
+    """No options: the shapes and frame counts are fixed."""
 
 
-if __name__ == "__main__":
-    main()
+def bench(args: argparse.Namespace) -> dict[str, Any]:
+    return run_bench()

@@ -1,6 +1,6 @@
 """Benchmark of the sim core on the insert_t scene, in one process.
 
-    python -m services.sim.bench --json
+    htd bench sim --json [--seconds 30]
 
 Measures (free-base robot holding its default pose under PD; it may topple, and is reset
 when it has fallen, so floor contacts are part of the load):
@@ -13,7 +13,6 @@ when it has fallen, so floor contacts are part of the load):
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from typing import Any
@@ -90,19 +89,10 @@ def run_bench(seconds_budget: float = 30.0) -> dict[str, Any]:
     }
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description="Benchmark the HTD sim core (insert_t).")
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--seconds", type=float, default=30.0, help="time budget [s]")
-    args = parser.parse_args(argv)
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seconds", type=float, default=30.0, help="time budget [s]")
+
+
+def bench(args: argparse.Namespace) -> dict[str, Any]:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    result = run_bench(args.seconds)
-    if args.json:
-        print(json.dumps(result))
-        return
-    for key, value in result.items():
-        print(f"{key:>20}: {value}")
-
-
-if __name__ == "__main__":
-    main()
+    return run_bench(args.seconds)

@@ -5,7 +5,7 @@ hand at 50 Hz (teleop first, then LBC / IK / retarget), 4 physics steps per tick
 `htd collect` runs them across processes, but in one process and about 10x faster. For
 iterating on an operator, not for recording:
 
-    python -m services.teleop.harness --episodes 5 --seed 0 [--render DIR] [--quiet]
+    htd harness --episodes 5 --seed 0 [--render DIR] [--quiet]
 
 prints per episode success / score and, at every phase boundary of the operator, the palm
 pose against its command, the hand links touching the block, the block pose and the score.
@@ -269,14 +269,17 @@ class Harness:
         self.physics.close()
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--episodes", type=int, default=1)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--render", type=Path, default=None, help="write PNGs at phase changes")
-    ap.add_argument("--quiet", action="store_true")
-    ap.add_argument("--episode-s", type=float, default=16.0)
-    args = ap.parse_args(argv)
+def add_args(p: argparse.ArgumentParser) -> None:
+    """The `htd harness` options."""
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--render", type=Path, default=None, help="write PNGs at phase changes")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--episode-s", type=float, default=16.0)
+
+
+def main(args: argparse.Namespace) -> int:
+    """`htd harness`: run `--episodes` seeded episodes, one line each, then the tally."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     if args.render is not None:
         args.render.mkdir(parents=True, exist_ok=True)
@@ -301,7 +304,3 @@ def main(argv: list[str] | None = None) -> int:
           f"{np.mean([r.score for r in results]):.2f}; scores "
           f"{[round(r.score, 1) for r in results]}")  # fmt: skip
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -4,7 +4,6 @@ htd view --save run.rrd --duration 30          live bus -> .rrd, headless
 htd view --serve                               live bus -> web viewer on 127.0.0.1:9090
 htd view recordings/ep0001.mcap --save ep.rrd  replay a recording into an .rrd
 htd view                                       live bus -> a native viewer window
-python -m services.viewer.cli ...              (the same, standalone)
 """
 
 from __future__ import annotations
@@ -23,6 +22,7 @@ from types import FrameType
 import rerun as rr
 
 from common.bus import BusConfig, ZenohBus
+from common.cli import bus_config
 from common.config import ConfigError
 
 from .blueprint import default_blueprint
@@ -249,8 +249,8 @@ class _StopFlag:
 # -- argparse ------------------------------------------------------------------------------
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """The `htd view` options (bus options are the CLI's own --robot/--bus)."""
+def add_args(p: argparse.ArgumentParser) -> None:
+    """The `htd view` options (the bus options, --robot/--bus, are added by `htd`)."""
     p.add_argument("source", nargs="?", default=None, help="MCAP file to replay (default: live)")
     p.add_argument("--save", default=None, metavar="FILE.rrd", help="write an .rrd file")
     p.add_argument("--serve", action="store_true", help="serve the web viewer (loopback)")
@@ -269,10 +269,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-robot", action="store_true", help="do not draw the robot model")
 
 
-def run_from_args(bus_cfg: BusConfig, args: argparse.Namespace) -> int:
-    """view_main with the options of `add_arguments`."""
+def main(args: argparse.Namespace) -> int:
+    """`htd view`: view_main with the options of `add_args`."""
     return view_main(
-        bus_cfg,
+        bus_config(args),
         args.source,
         args.save,
         args.serve,
@@ -291,25 +291,3 @@ def run_from_args(bus_cfg: BusConfig, args: argparse.Namespace) -> int:
         robot=not args.no_robot,
     )
 
-
-def main(argv: Sequence[str] | None = None) -> int:
-    from common.config import from_dict, parse_overrides
-
-    ap = argparse.ArgumentParser(prog="python -m services.viewer.cli", description=__doc__)
-    add_arguments(ap)
-    ap.add_argument("--robot", default=None, help="robot name in keys (default g1)")
-    ap.add_argument("--bus", action="append", metavar="KEY=VALUE", help="bus setting")
-    args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        data = parse_overrides(args.bus or [])
-        if args.robot:
-            data["robot"] = args.robot
-        return run_from_args(from_dict(BusConfig, data, prefix="bus."), args)
-    except ConfigError as e:
-        print(f"htd view: {e}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,6 +1,6 @@
 """Synthetic bus traffic for trying and testing the viewer without the sim.
 
-    python -m services.viewer.synthetic --duration 5 [--bus rendezvous=tcp/127.0.0.1:7500]
+    htd synthetic --duration 5 [--bus rendezvous=tcp/127.0.0.1:7500]
 
 publishes, at a 200 Hz tick: state/joints, state/base, both hands' tactile (a contact
 sweeping over the index finger's nail) and hand force, cmd/body, target/hand at 50 Hz, the
@@ -10,7 +10,6 @@ four cameras at 30 Hz (small gradient images), and an episode start event.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from collections.abc import Iterator
 
@@ -84,18 +83,12 @@ def publish(bus_cfg: object, duration: float) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    from common.bus import BusConfig
-    from common.config import from_dict, parse_overrides
-
-    ap = argparse.ArgumentParser(prog="python -m services.viewer.synthetic")
-    ap.add_argument("--duration", type=float, default=5.0)
-    ap.add_argument("--bus", action="append", metavar="KEY=VALUE")
-    args = ap.parse_args(argv)
-    return publish(
-        from_dict(BusConfig, parse_overrides(args.bus or []), prefix="bus."), args.duration
-    )
+def add_args(p: argparse.ArgumentParser) -> None:
+    """The `htd synthetic` options (the bus options are added by `htd`)."""
+    p.add_argument("--duration", type=float, default=5.0, help="publish for N seconds")
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+def main(args: argparse.Namespace) -> int:
+    from common.cli import bus_config
+
+    return publish(bus_config(args), args.duration)

@@ -1,5 +1,5 @@
-"""Training-env throughput: `python -m training.lbc.bench_physics --json [--physics warp]
-[--device cuda:0] [--envs N] [--steps K] [--threads T]`.
+"""Training-env throughput: `htd bench lbc-physics --json [--physics warp] [--device cuda:0]
+[--envs N] [--steps K] [--threads T]`.
 
 Runs `LBCEnv.step` (physics, rewards, observations, resets; full randomization) with small
 random actions for K control steps after one warm-up step (Warp compiles its kernels on
@@ -12,11 +12,12 @@ MuJoCo engine's threads (`env.physics_threads`; 0 = all cores, the default); the
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import numpy as np
 import torch
+
+from common.config import ConfigError
 
 from .env import EnvConfig, LBCEnv
 from .physics import PHYSICS
@@ -50,29 +51,22 @@ def run(physics: str, device: str, envs: int, steps: int, seed: int = 0,
             "torch_threads": torch.get_num_threads()}  # fmt: skip
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m training.lbc.bench_physics", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    ap.add_argument("--physics", choices=PHYSICS, default="mujoco")
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--envs", type=int, default=16)
-    ap.add_argument("--steps", type=int, default=50)
-    ap.add_argument(
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--physics", choices=PHYSICS, default="mujoco")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--envs", type=int, default=16)
+    p.add_argument("--steps", type=int, default=50)
+    p.add_argument(
         "--threads",
         type=int,
         default=0,
         help="mujoco physics threads (env.physics_threads; 0 = all cores)",
     )
-    ap.add_argument("--json", action="store_true")
-    a = ap.parse_args(argv)
+
+
+def bench(a: argparse.Namespace) -> dict[str, object]:
     if a.envs < 1 or a.steps < 1:
-        ap.error(f"--envs {a.envs} --steps {a.steps}: both must be >= 1")
+        raise ConfigError(f"--envs {a.envs} --steps {a.steps}: both must be >= 1")
     if a.threads < 0:
-        ap.error(f"--threads {a.threads}: must be >= 0 (0 = all cores)")
-    res = run(a.physics, a.device, a.envs, a.steps, threads=a.threads)
-    print(json.dumps(res) if a.json else "\n".join(f"{k:>14}: {v}" for k, v in res.items()))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+        raise ConfigError(f"--threads {a.threads}: must be >= 0 (0 = all cores)")
+    return run(a.physics, a.device, a.envs, a.steps, threads=a.threads)

@@ -1,10 +1,10 @@
-"""`python -m training.lbc.cli train --stage teacher|student --iterations N --envs E --out DIR`
+"""`htd train lbc --stage teacher|student --iterations N --envs E --out DIR`
 
-    python -m training.lbc.cli train --stage teacher --iterations 500 --envs 24 --out runs/t
-    python -m training.lbc.cli train --stage teacher --iterations 500 --out runs/t --resume runs/t
-    python -m training.lbc.cli train --stage student --teacher runs/t --iterations 50 --out runs/s
+    htd train lbc --stage teacher --iterations 500 --envs 24 --out runs/t
+    htd train lbc --stage teacher --iterations 500 --out runs/t --resume runs/t
+    htd train lbc --stage student --teacher runs/t --iterations 50 --out runs/s
     # at scale: all robots as MuJoCo Warp worlds on a GPU, PPO on the same GPU
-    python -m training.lbc.cli train --stage teacher --physics warp --device cuda:0 \
+    htd train lbc --stage teacher --physics warp --device cuda:0 \
         --envs 4096 --iterations 3000 --out runs/t_gpu
 
 `--set section.key=value` overrides any config field (sections: env, rewards,
@@ -17,12 +17,9 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
-import logging
 from typing import Any
 
-from .dagger import DaggerConfig
-from .env import EnvConfig
-from .train import RunConfig, train_student, train_teacher
+from common.config import ConfigError
 
 _ENV_SECTIONS = ("rewards", "randomization", "curriculum", "arms")
 
@@ -40,31 +37,35 @@ def _parse_value(text: str) -> Any:
 def _override(obj: Any, key: str, value: Any, where: str) -> Any:
     names = {f.name: f for f in dataclasses.fields(obj)}
     if key not in names:
-        raise SystemExit(f"--set {where}.{key}: unknown key; valid: {', '.join(names)}")
+        raise ConfigError(f"--set {where}.{key}: unknown key; valid: {', '.join(names)}")
     current = getattr(obj, key)
     if isinstance(current, tuple) and isinstance(value, list | tuple):
         value = tuple(value)
     elif isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
     elif current is not None and not isinstance(value, type(current)) and key != "weights":
-        raise SystemExit(f"--set {where}.{key}={value!r}: expected {type(current).__name__}")
+        raise ConfigError(f"--set {where}.{key}={value!r}: expected {type(current).__name__}")
     if key == "weights" or isinstance(current, dict):
         value = {**current, **value}
     return dataclasses.replace(obj, **{key: value})
 
 
-def build_config(a: argparse.Namespace) -> RunConfig:
+def build_config(a: argparse.Namespace) -> Any:
+    """The RunConfig of the options; a mistake raises ConfigError (a ValueError)."""
+    from .dagger import DaggerConfig
+    from .env import EnvConfig
     from .ppo import PPOConfig
+    from .train import RunConfig
 
     if a.physics == "mujoco" and a.device != "cpu" and a.stage == "student":
-        raise SystemExit(f"--device {a.device}: the student stage runs its networks on the CPU; "
+        raise ConfigError(f"--device {a.device}: the student stage runs its networks on the CPU; "
                          "a GPU is used there only with --physics warp")  # fmt: skip
     env = EnvConfig(num_envs=a.envs, seed=a.seed, hands=a.hands, physics=a.physics,
                     device=a.device if a.physics == "warp" else "cpu")  # fmt: skip
     ppo, dagger = PPOConfig(), DaggerConfig()
     for item in a.set or []:
         if "=" not in item or "." not in item.split("=", 1)[0]:
-            raise SystemExit(f"--set {item!r}: expected section.key=value")
+            raise ConfigError(f"--set {item!r}: expected section.key=value")
         path, text = item.split("=", 1)
         section, key = path.split(".", 1)
         value = _parse_value(text)
@@ -79,9 +80,9 @@ def build_config(a: argparse.Namespace) -> RunConfig:
             dagger = _override(dagger, key, value, "dagger")
         else:
             valid = ", ".join(("env", *_ENV_SECTIONS, "ppo", "dagger"))
-            raise SystemExit(f"--set {item!r}: unknown section {section!r}; valid: {valid}")
+            raise ConfigError(f"--set {item!r}: unknown section {section!r}; valid: {valid}")
     if a.restart_lr and (a.stage != "teacher" or not a.resume):
-        raise SystemExit(f"--restart-lr {a.restart_lr}: only with --stage teacher --resume DIR")
+        raise ConfigError(f"--restart-lr {a.restart_lr}: only with --stage teacher --resume DIR")
     return RunConfig(out=a.out, iterations=a.iterations, resume=a.resume or "",
                      teacher=a.teacher or "", minutes=a.minutes, save_every=a.save_every,
                      threads=a.threads, env=env, ppo=ppo, dagger=dagger,
@@ -89,11 +90,8 @@ def build_config(a: argparse.Namespace) -> RunConfig:
                      device=a.device if a.stage == "teacher" else "cpu")  # fmt: skip
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m training.lbc.cli", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    t = sub.add_parser("train", help="train the teacher (PPO) or the student (DAgger)")
+def add_args(t: argparse.ArgumentParser) -> None:
+    """The `htd train lbc` options."""
     t.add_argument("--stage", choices=("teacher", "student"), required=True)
     t.add_argument("--iterations", type=int, default=100)
     t.add_argument("--envs", type=int, default=16)
@@ -119,12 +117,15 @@ def main(argv: list[str] | None = None) -> int:
         "(the schedule can settle at its 1e-5 floor); 0 keeps the saved one",
     )
     t.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE")
-    a = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    cfg = build_config(a)
-    (train_teacher if a.stage == "teacher" else train_student)(cfg)
+
+
+def main(a: argparse.Namespace) -> int:
+    """`htd train lbc`: train the teacher (PPO) or the student (DAgger)."""
+    from . import train
+
+    try:
+        cfg = build_config(a)
+    except ValueError as e:  # a config class's own check, e.g. EnvConfig's
+        raise ConfigError(str(e)) from e
+    (train.train_teacher if a.stage == "teacher" else train.train_student)(cfg)
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

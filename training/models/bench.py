@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import time
 from typing import Any
 
@@ -89,3 +90,23 @@ def bench_inference(
         "infer_ms_p99": times[min(len(times) - 1, round(0.99 * (len(times) - 1)))],
         "params_m": model.num_params() / 1e6,
     }
+
+
+# -- `htd bench infer --json [--preset act]` ---------------------------------------------
+
+
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="htd")
+    p.add_argument("--image-hw", type=int, nargs=2, default=(60, 80), metavar=("H", "W"))
+    p.add_argument("--iters", type=int, default=100)
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--eager", action="store_true", help="time eager model.act, not infer.Actor")
+    p.add_argument("--compile", action="store_true", help="time torch.compile (slow first call)")
+
+
+def bench(a: argparse.Namespace) -> dict[str, Any]:
+    """`bench_inference` of the options, with the preset and thread count it ran with."""
+    r = bench_inference(a.preset, tuple(a.image_hw), a.iters, threads=a.threads,
+                        fast=not a.eager, compile=a.compile)  # fmt: skip
+    return {"preset": a.preset, "image_hw": list(a.image_hw), "threads": a.threads,
+            **{k: round(v, 3) for k, v in r.items()}}  # fmt: skip
