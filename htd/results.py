@@ -485,4 +485,3 @@ def main(args: argparse.Namespace) -> int:
         Path(args.doc).write_text(text)
         print(text)
     return 0
-

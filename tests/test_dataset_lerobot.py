@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from training.cli import train_main
+from htd.cli import main as htd_main
 from training.episodes import load_episode, load_file_episodes
 from training.lerobot_export import DATA_FILE, EPISODES_FILE, export_lerobot
 from training.models import preset
@@ -25,9 +25,9 @@ def test_export_lerobot_v3(tmp_path: Path) -> None:
     data = tmp_path / "episodes"
     files = write_synthetic_dataset(data, episodes=2, seconds=1.0, camera_hw=(36, 48))
     out = tmp_path / "lerobot"
-    argv = ["export-lerobot", "--data", str(data), "--out", str(out), "--set",
+    argv = ["train", "export-lerobot", "--data", str(data), "--out", str(out), "--set",
             "model.image_hw=[32,40]"]  # fmt: skip
-    assert train_main(argv) == 0
+    assert htd_main(argv) == 0
     info = json.loads((out / "meta" / "info.json").read_text())
     assert info["codebase_version"] == "v3.0" and info["fps"] == 30.0
     assert info["total_episodes"] == 2 and info["total_frames"] == 62

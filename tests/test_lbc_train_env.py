@@ -263,29 +263,31 @@ def test_physics_threads_config() -> None:
 
 
 def test_physics_threads_reach_the_env_from_the_cli(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     pytest.importorskip("rsl_rl")
-    from training.lbc import cli
+    from htd.cli import main as htd_main
+    from training.lbc import train
 
     seen: list = []  # type: ignore[type-arg]
-    monkeypatch.setattr(cli, "train_teacher", seen.append)
-    args = ["train", "--stage", "teacher", "--out", str(tmp_path), "--set"]
-    cli.main([*args, "env.physics_threads=3"])
+    monkeypatch.setattr(train, "train_teacher", seen.append)
+    args = ["train", "lbc", "--stage", "teacher", "--out", str(tmp_path), "--set"]
+    assert htd_main([*args, "env.physics_threads=3"]) == 0
     assert seen[0].env.physics_threads == 3
-    with pytest.raises(ValueError, match="EnvConfig.physics_threads must be an int >= 0"):
-        cli.main([*args, "env.physics_threads=-2"])
-    with pytest.raises(SystemExit, match="env.physics_threads=2.5: expected int"):
-        cli.main([*args, "env.physics_threads=2.5"])
+    assert htd_main([*args, "env.physics_threads=-2"]) == 2
+    assert "EnvConfig.physics_threads must be an int >= 0" in capsys.readouterr().err
+    assert htd_main([*args, "env.physics_threads=2.5"]) == 2
+    assert "env.physics_threads=2.5: expected int" in capsys.readouterr().err
 
 
 def test_bench_physics_threads_flag(capsys: pytest.CaptureFixture[str]) -> None:
     import json
 
-    from training.lbc import bench_physics
+    from htd.cli import main as htd_main
 
-    assert bench_physics.main(["--envs", "2", "--steps", "1", "--threads", "2", "--json"]) == 0
+    bench = ["bench", "lbc-physics", "--envs", "2", "--steps", "1"]
+    assert htd_main([*bench, "--threads", "2", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["physics_threads"] == 2 and res["envs"] == 2 and res["steps_per_s"] > 0
-    with pytest.raises(SystemExit):
-        bench_physics.main(["--threads", "-1"])
+    assert htd_main([*bench, "--threads", "-1"]) == 2
+    assert "--threads -1: must be >= 0" in capsys.readouterr().err

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import torch
 
+from htd.cli import main as htd_main
 from services.lbc import rl
 from services.lbc.backend import Proprio
 from services.lbc.commands import NEUTRAL
-from training.lbc import cli
 from training.lbc.dagger import DaggerConfig
 from training.lbc.env import EnvConfig
 from training.lbc.ppo import PPOConfig
@@ -67,12 +67,16 @@ def test_a_resumed_teacher_can_restart_its_learning_rate(teacher_dir: Path, tmp_
     assert kept["learning_rate"] == saved and new["learning_rate"] == saved / 3
 
 
-def test_restart_lr_is_refused_where_it_would_be_ignored(tmp_path: Path) -> None:
-    with pytest.raises(SystemExit, match="only with --stage teacher --resume"):
-        cli.main(["train", "--stage", "teacher", "--out", str(tmp_path), "--restart-lr", "1e-4"])
-    with pytest.raises(SystemExit, match="only with --stage teacher --resume"):
-        cli.main(["train", "--stage", "student", "--teacher", str(tmp_path), "--out",
-              str(tmp_path / "s"), "--resume", str(tmp_path), "--restart-lr", "1e-4"])  # fmt: skip
+def test_restart_lr_is_refused_where_it_would_be_ignored(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert htd_main(["train", "lbc", "--stage", "teacher", "--out", str(tmp_path),
+                     "--restart-lr", "1e-4"]) == 2  # fmt: skip
+    assert "only with --stage teacher --resume" in capsys.readouterr().err
+    assert htd_main(["train", "lbc", "--stage", "student", "--teacher", str(tmp_path), "--out",
+                     str(tmp_path / "s"), "--resume", str(tmp_path), "--restart-lr",
+                     "1e-4"]) == 2  # fmt: skip
+    assert "only with --stage teacher --resume" in capsys.readouterr().err
 
 
 def test_dagger_student_loads_in_the_rl_backend(teacher_dir: Path, tmp_path: Path) -> None:
@@ -109,19 +113,19 @@ def test_dagger_student_loads_in_the_rl_backend(teacher_dir: Path, tmp_path: Pat
         assert rl.RLBackend(out, runtime="onnx").runtime == "onnx"
 
 
-def test_cli_overrides_and_errors(tmp_path: Path) -> None:
-    argv = ["train", "--stage", "teacher", "--iterations", "1", "--envs", "2", "--out",
+def test_cli_overrides_and_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["train", "lbc", "--stage", "teacher", "--iterations", "1", "--envs", "2", "--out",
             str(tmp_path / "t"), "--set", "ppo.steps_per_env=4", "--set",
             "ppo.actor_hidden=[16]", "--set", "ppo.critic_hidden=[16]",
             "--set", "randomization.enabled=false", "--set", "rewards.sigma_h=0.05"]  # fmt: skip
-    assert cli.main(argv) == 0
+    assert htd_main(argv) == 0
     meta = json.loads((tmp_path / "t" / "teacher.json").read_text())
     assert meta["env"]["randomization"]["enabled"] is False
     assert meta["env"]["rewards"]["sigma_h"] == 0.05 and meta["samples"] == 8
-    with pytest.raises(SystemExit, match="valid"):
-        cli.main([*argv[:9], "--set", "ppo.nope=1"])
-    with pytest.raises(SystemExit, match="unknown section"):
-        cli.main([*argv[:9], "--set", "foo.bar=1"])
+    assert htd_main([*argv[:10], "--set", "ppo.nope=1"]) == 2
+    assert "valid" in capsys.readouterr().err
+    assert htd_main([*argv[:10], "--set", "foo.bar=1"]) == 2
+    assert "unknown section" in capsys.readouterr().err
     with pytest.raises(ValueError, match="teacher"):
         train_student(RunConfig(out=str(tmp_path / "s"), iterations=1, env=replace(ENV)))
 

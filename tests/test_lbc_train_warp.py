@@ -112,15 +112,18 @@ def test_physics_and_device_are_checked() -> None:
         LBCEnv(EnvConfig(num_envs=1, physics="warp", device="cuda:7"))
 
 
-def test_cli_physics_and_device_flags(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from training.lbc import cli
+def test_cli_physics_and_device_flags(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from htd.cli import main as htd_main
+    from training.lbc import train
 
     seen: list[RunConfig] = []
-    monkeypatch.setattr(cli, "train_teacher", seen.append)
-    cli.main(["train", "--stage", "teacher", "--out", str(tmp_path), "--physics", "warp",
-              "--device", "cpu"])  # fmt: skip
+    monkeypatch.setattr(train, "train_teacher", seen.append)
+    assert htd_main(["train", "lbc", "--stage", "teacher", "--out", str(tmp_path), "--physics",
+                     "warp", "--device", "cpu"]) == 0  # fmt: skip
     cfg = seen[0]
     assert cfg.env.physics == "warp" and cfg.env.device == "cpu" and cfg.device == "cpu"
-    with pytest.raises(SystemExit, match="student stage runs its networks on the CPU"):
-        cli.main(["train", "--stage", "student", "--out", str(tmp_path), "--teacher",
-                  str(tmp_path), "--device", "cuda:0"])  # fmt: skip
+    assert htd_main(["train", "lbc", "--stage", "student", "--out", str(tmp_path), "--teacher",
+                     str(tmp_path), "--device", "cuda:0"]) == 2  # fmt: skip
+    assert "student stage runs its networks on the CPU" in capsys.readouterr().err

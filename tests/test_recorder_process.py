@@ -176,8 +176,8 @@ def test_a_full_disk_stops_the_recorder_cleanly(procs, rendezvous, tiny_disk) ->
 
 
 def test_htd_record_reports_drops_live(procs, rendezvous, tmp_path: Path) -> None:
-    argv = [sys.executable, "-m", "services.recorder.cli", "--out", str(tmp_path)]
-    argv += ["--rendezvous", rendezvous, "--duration", "30", "--exclude", "camera/**"]
+    argv = htd_cmd("record", "--out", str(tmp_path), "--bus", f"rendezvous={rendezvous}")
+    argv += ["--duration", "30", "--exclude", "camera/**"]
     rec = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, text=True)
     procs.append(rec)
     pub = start_publisher(procs, rendezvous, "episode", token="record")
@@ -197,7 +197,7 @@ def test_htd_record_reports_drops_live(procs, rendezvous, tmp_path: Path) -> Non
 @pytest.mark.slow
 def test_the_benchmark_load_records_without_drops() -> None:
     out = subprocess.run(
-        [sys.executable, "-m", "services.recorder.bench", "--json", "--duration", "5"],
+        htd_cmd("bench", "recorder", "--json", "--duration", "5"),
         capture_output=True,
         text=True,
         cwd=ROOT,

@@ -10,10 +10,18 @@ from typing import Any
 import pytest
 
 from common import messages as m
+from common.config import ConfigError
 from htd import results
+from htd.cli import parse_args
 from htd.collect import build_profile
 from services.policy.eval import summarize
 from training.synthetic import EpisodeWriter
+
+
+def _results(argv: list[str]) -> int:
+    """`htd results ARGV` in this process, its errors raised."""
+    args = parse_args(["results", *argv])
+    return int(args.func(args))
 
 
 def _episode(rec: Path, seed: int, complete: bool = True, success: bool = True,
@@ -81,7 +89,7 @@ def test_stages_resume_where_their_outputs_stop(tmp_path: Path, monkeypatch: Any
     doc = tmp_path / "results.md"
     argv = ["--out", str(out), "--demos", "5", "--steps", "80", "--eval-episodes", "2",
             "--presets", "act", "htd", "--doc", str(doc)]  # fmt: skip
-    assert results.main(argv) == 0
+    assert _results(argv) == 0
     collect, train, *evals = calls
     assert collect[:2] == ["collect", "--task"] and collect[collect.index("--episodes") + 1] == "2"
     assert collect[collect.index("--seed") + 1] == "3"  # continues after seeds 0..2
@@ -100,10 +108,10 @@ def test_stages_resume_where_their_outputs_stop(tmp_path: Path, monkeypatch: Any
     (run_dir / "latest").symlink_to("step_0000080")
     for i in range(3, 5):
         _episode(rec, i)
-    assert results.main(argv) == 0
+    assert _results(argv) == 0
     assert [c[:2] for c in calls] == [["eval", "--task"]] and "runs/act/latest" in calls[0][4]
     calls.clear()
-    assert results.main(argv) == 0
+    assert _results(argv) == 0
     assert calls == []
 
 
@@ -122,7 +130,7 @@ def test_cut_short_files_do_not_count_and_their_seeds_are_collected_again(
     monkeypatch.setattr(results, "_run", _fake_run(calls))
     argv = ["--out", str(out), "--demos", "5", "--presets", "act", "--stages", "collect",
             "--collect-set", "sim.width=96", "--doc", str(tmp_path / "r.md")]  # fmt: skip
-    assert results.main(argv) == 0
+    assert _results(argv) == 0
     # one `htd collect` (one start-up) for both gaps: the sim is given the seed list
     assert calls == [["collect", "--task", "insert_t", "--episodes", "2",
                       "--out", str(rec), "--seed", "2", "--set", "sim.seeds=[2,4]",
@@ -245,7 +253,7 @@ def test_parallel_training_jobs_log_to_files_and_evals_take_overrides(
             "--presets", "act", "htd", "htd_no_td", "--jobs", "2", "--doc",
             str(tmp_path / "r.md"), "--eval-jobs", "2",
             "--eval-set", "policy.execution=ensemble"]  # fmt: skip
-    assert results.main(argv) == 0
+    assert _results(argv) == 0
     trains = [c for c in calls if c[0] == "train"]
     assert sorted(c[2] for c in trains) == ["act", "htd", "htd_no_td"]
     assert sorted(p.name for p in logs if "train" in p.name) == [
@@ -257,8 +265,8 @@ def test_parallel_training_jobs_log_to_files_and_evals_take_overrides(
     assert {c[-1] for c in evals} <= {f"bus.rendezvous=tcp/127.0.0.1:{p}" for p in (7460, 7461)}
     assert sorted(p.name for p in logs if "eval" in p.name) == [
         "act.eval.log", "htd.eval.log", "htd_no_td.eval.log"]  # fmt: skip
-    with pytest.raises(SystemExit):
-        results.main([*argv[:-2], "--jobs", "0"])
+    with pytest.raises(ConfigError, match="--jobs: 0; must be at least 1"):
+        _results([*argv[:-2], "--jobs", "0"])
 
 
 def test_a_failed_training_stops_the_presets_not_yet_started(
@@ -277,7 +285,7 @@ def test_a_failed_training_stops_the_presets_not_yet_started(
     argv = ["--out", str(tmp_path / "res"), "--demos", "1", "--steps", "10",
             "--presets", "act", "htd", "htd_no_td", "--doc", str(tmp_path / "r.md")]  # fmt: skip
     with pytest.raises(SystemExit, match="train/act failed"):
-        results.main(argv)
+        _results(argv)
     assert started == ["train/act"]  # neither later preset was started, nor any eval
 
 
@@ -285,10 +293,10 @@ def test_more_eval_seeds_run_only_the_new_ones_and_merge(tmp_path: Path, monkeyp
     out, argv, calls = _eval_setup(tmp_path, monkeypatch)
     run_dir = out / "runs" / "act"
     doc = tmp_path / "r.md"
-    assert results.main([*argv, "--eval-episodes", "2"]) == 0
+    assert _results([*argv, "--eval-episodes", "2"]) == 0
     assert "| 0.50 | 0.600 ± 0.400 |" in doc.read_text()
     calls.clear()
-    assert results.main([*argv, "--eval-episodes", "4"]) == 0
+    assert _results([*argv, "--eval-episodes", "4"]) == 0
     (ev,) = calls
     assert ev[ev.index("--seeds") + 1 : ev.index("--json")] == ["1000002", "1000003"]
     merged = json.loads((out / "eval" / "act.json").read_text())
@@ -298,22 +306,20 @@ def test_more_eval_seeds_run_only_the_new_ones_and_merge(tmp_path: Path, monkeyp
     assert "| 0.75 | 0.800 ± 0.200 |" in doc.read_text()
     # a smaller table uses its own seeds from the same file, and runs nothing
     calls.clear()
-    assert results.main([*argv, "--eval-episodes", "2"]) == 0
+    assert _results([*argv, "--eval-episodes", "2"]) == 0
     assert calls == [] and "| 0.50 | 0.600 ± 0.400 |" in doc.read_text()
     # retrained: the old file is set aside, every seed runs again
     (run_dir / "step_0000020").mkdir()
     (run_dir / "latest").unlink()
     (run_dir / "latest").symlink_to("step_0000020")
-    assert results.main([*argv, "--eval-episodes", "2"]) == 0
+    assert _results([*argv, "--eval-episodes", "2"]) == 0
     assert len(calls) == 1 and (out / "eval" / "act.step_10.json").exists()
     redone = json.loads((out / "eval" / "act.json").read_text())
     assert redone["step"] == 20 and [e["seed"] for e in redone["per_episode"]] == [
         1_000_000, 1_000_001]  # fmt: skip
     # another --eval-set: set aside as well
     calls.clear()
-    assert (
-        results.main([*argv, "--eval-episodes", "2", "--eval-set", "policy.execution=newest"]) == 0
-    )
+    assert _results([*argv, "--eval-episodes", "2", "--eval-set", "policy.execution=newest"]) == 0
     assert len(calls) == 1 and (out / "eval" / "act.other.json").exists()
 
 
@@ -344,7 +350,7 @@ def test_a_finished_batch_left_by_a_killed_run_is_merged_not_rerun(
     (ev / "act.seeds_1000000-1000001.json").write_text(json.dumps(
         summarize("insert_t", "ckpt", eps)))  # fmt: skip
     (ev / "act.seeds_1000005-1000009.json").write_text("{}")  # another run's batch
-    assert results.main([*argv, "--eval-episodes", "2"]) == 0
+    assert _results([*argv, "--eval-episodes", "2"]) == 0
     assert calls == []
     merged = json.loads((ev / "act.json").read_text())
     assert merged["success_rate"] == 1.0 and merged["step"] == 10
@@ -360,15 +366,15 @@ def test_a_malformed_eval_file_is_set_aside_and_a_short_one_is_flagged(
     ev.mkdir()
     twice = [{"seed": 1_000_000, "success": True, "score": 1.0}] * 2
     (ev / "act.json").write_text(json.dumps({"per_episode": twice, "step": 10}))
-    assert results.main([*argv, "--eval-episodes", "2"]) == 0
+    assert _results([*argv, "--eval-episodes", "2"]) == 0
     assert (ev / "act.bad.json").exists() and len(calls) == 1
     # the report of a file that lacks some of the table's seeds says so
     calls.clear()
     doc = tmp_path / "r.md"
-    assert results.main([*argv, "--eval-episodes", "3", "--stages", "report"]) == 0
+    assert _results([*argv, "--eval-episodes", "3", "--stages", "report"]) == 0
     assert calls == [] and "| 0.50 (2 of 3 seeds) | 0.600 ± 0.400 |" in doc.read_text()
-    with pytest.raises(SystemExit):
-        results.main([*argv, "--eval-episodes", "0"])
+    with pytest.raises(ConfigError, match="--eval-episodes: 0"):
+        _results([*argv, "--eval-episodes", "0"])
 
 
 def test_merging_overlapping_seeds_is_refused() -> None:

@@ -6,12 +6,12 @@ import json
 
 import pytest
 
-from training.bench import bench_main
+from htd.cli import main
 
 
 @pytest.mark.slow
 def test_bench_train_json(capsys: pytest.CaptureFixture[str]) -> None:
-    assert bench_main(json=True) == 0
+    assert main(["bench", "train", "--json"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["bench"] == "train" and [m["model"] for m in out["models"]] == ["htd", "act"]
     for m in out["models"]:
@@ -28,7 +28,6 @@ def test_htd_bench_train_json_prints_one_object(
 ) -> None:
     """`--json` after the benchmark's name reaches it (argparse puts it in `rest`)."""
     import training.bench
-    from htd.cli import main
 
     row = dict(model="htd", params_m=4.654, samples_per_s=1.0, data_wait_frac=0.01,
                infer_ms_p50=10.0, infer_ms_p99=20.0)  # fmt: skip
@@ -40,4 +39,5 @@ def test_htd_bench_train_json_prints_one_object(
     assert main(["bench", "--json", "train"]) == 0
     assert json.loads(capsys.readouterr().out) == stub
     assert main(["bench", "train"]) == 0
-    assert "htd:" in capsys.readouterr().out
+    table = capsys.readouterr().out  # the shared printer: the models as rows
+    assert "samples_per_s" in table and "wall_s: 0.0" in table

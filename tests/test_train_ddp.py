@@ -24,7 +24,7 @@ def test_two_process_ddp_ranks_agree(tmp_path: Path) -> None:
     cmd = [
         sys.executable, "-m", "torch.distributed.run",
         "--nproc_per_node", "2", "--master_port", str(free_port()),
-        "-m", "training.cli",
+        "-m", "htd.cli", "train",
         "--preset", "htd", "--data", str(data), "--out", str(out), "--steps", "4",
         "--batch-size", "4",
         *(a for s in [*sets, "ckpt_every=2", "val_every=2", "warmup_steps=1", "num_workers=0",

@@ -11,7 +11,9 @@ import torch
 from safetensors.torch import load_file
 
 from common.config import ConfigError, from_dict
-from training.cli import parse_train_config, train_main
+from htd.cli import main as htd_main
+from htd.cli import parse_args
+from training.cli import train_config
 from training.config import TrainConfig
 from training.dataset import ChunkDataset
 from training.episodes import Episode, load_episode
@@ -138,12 +140,13 @@ def test_config_is_strict() -> None:
         TrainConfig(preset="nope")
     with pytest.raises(ConfigError, match="unknown ModelConfig keys"):
         TrainConfig(model={"horizont": 3})
-    cfg = parse_train_config(
-        ["--preset", "act", "--data", "d", "--out", "o", "--set", "model.horizon=12"]
-    )
+    cfg = train_config(
+        parse_args(["train", "--preset", "act", "--data", "d", "--out", "o", "--set",
+                    "model.horizon=12"])
+    )  # fmt: skip
     assert cfg.model_config().horizon == 12 and cfg.preset == "act"
-    assert train_main(["--data", "d", "--out", "o", "--set", "lr=fast"]) == 2
-    assert train_main(["--data", "d"]) == 2
+    assert htd_main(["train", "--data", "d", "--out", "o", "--set", "lr=fast"]) == 2
+    assert htd_main(["train", "--data", "d"]) == 2
 
 
 def test_episode_filter_reads_the_recorder_metadata(tmp_path: Path) -> None:

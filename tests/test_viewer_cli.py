@@ -1,7 +1,6 @@
 """`htd view` end to end: live from a real bus, and the rerun server it owns."""
 
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -14,7 +13,7 @@ from common.bus import BusConfig
 from common.config import ConfigError
 from services.viewer.cli import _start_sinks, view_main
 from services.viewer.process import RerunProcess
-from tests.conftest import wait_for
+from tests.conftest import htd_cmd, wait_for
 
 
 def _entities(path: Path) -> set[str]:
@@ -26,7 +25,7 @@ def test_live_from_a_real_bus_writes_an_rrd(
     tmp_path: Path, rendezvous: str, procs: list[subprocess.Popen[bytes]]
 ) -> None:
     bus = ["--bus", f"rendezvous={rendezvous}"]
-    cmd = [sys.executable, "-m", "services.viewer.synthetic", "--duration", "8", *bus]
+    cmd = htd_cmd("synthetic", "--duration", "8", *bus)
     pub = subprocess.Popen(cmd, stdout=subprocess.PIPE)
     procs.append(pub)
     assert pub.stdout is not None and pub.stdout.readline().strip() == b"publishing"

@@ -32,7 +32,7 @@ import numpy as np
 
 from training.models.config import ACT_KEYS, ModelConfig
 
-from .episodes import Episode, find_episodes, load_file_episodes
+from .episodes import Episode, load_file_episodes
 
 log = logging.getLogger(__name__)
 

@@ -246,8 +246,9 @@ def bench(a: argparse.Namespace) -> dict[str, Any]:
         if getattr(a, name) <= 0:
             raise ConfigError(f"--{name.replace('_', '-')}: {getattr(a, name)}; must be > 0")
     if not 0.02 <= a.range_window_s <= a.range_hold_s:
-        raise ConfigError(f"--range-window-s: {a.range_window_s}; must be in [0.02, "
-                          f"--range-hold-s = {a.range_hold_s}] (one 50 Hz tick at least)")  # fmt: skip
+        hold = f"--range-hold-s = {a.range_hold_s}"
+        raise ConfigError(f"--range-window-s: {a.range_window_s}; must be in [0.02, {hold}] "
+                          "(one 50 Hz tick at least)")  # fmt: skip
     model = parse_overrides(a.model)
     model_config(model)
     res = run_bench(a.backend, a.envs, a.steps, a.resample_s, a.seed, a.workers, a.checkpoint,

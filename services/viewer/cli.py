@@ -15,7 +15,6 @@ import signal
 import sys
 import time
 import urllib.parse
-from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 
@@ -290,4 +289,3 @@ def main(args: argparse.Namespace) -> int:
         jpeg_quality=args.jpeg,
         robot=not args.no_robot,
     )
-
