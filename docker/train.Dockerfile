@@ -4,7 +4,7 @@
 #   docker run --gpus all --ipc=host -v "$PWD/recordings:/data:ro" -v "$PWD/runs:/checkpoints" \
 #     htd-train --preset htd --data /data --out /checkpoints/htd-1 --steps 100000
 # More GPUs: add --entrypoint torchrun and pass
-#   --nproc_per_node 8 -m training.cli --preset htd --data /data --out /checkpoints/htd-1
+#   --nproc_per_node 8 -m htd.cli train --preset htd --data /data --out /checkpoints/htd-1
 # BASE_IMAGE must carry the torch that pyproject.toml pins (else pip installs that wheel).
 ARG BASE_IMAGE=pytorch/pytorch:2.14.1-cuda12.8-cudnn9-runtime
 FROM ${BASE_IMAGE}
