@@ -76,8 +76,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.config_json:
         data = merge(data, json.loads(args.config_json))
     data = merge(data, parse_overrides(args.set or []))
-    if bus := bus_settings(args):
-        data = merge(data, {"bus": bus})
+    if over := bus_settings(args):
+        data = merge(data, {"bus": over})
     cfg = from_dict(cls.config_type, data)
     with ZenohBus(cfg.bus) as bus:
         return int(cls(cfg, bus, name=args.name).run(max_ticks=args.ticks))
