@@ -180,7 +180,7 @@ def collect(args: argparse.Namespace, out: Path, state: State) -> None:
               "--out", str(rec), "--seed", str(seeds[0]))  # fmt: skip
     if seeds != list(range(seeds[0], seeds[0] + len(seeds))):  # gaps: the sim's seed list
         cmd += ["--set", f"sim.seeds=[{','.join(map(str, seeds))}]"]
-    cmd += _bus_args(args) + sum((["--set", s] for s in args.collect_set), [])
+    cmd += bus_args(args) + sum((["--set", s] for s in args.collect_set), [])
     _run(state, "collect", cmd)
 
 
@@ -288,12 +288,12 @@ def _eval(args: argparse.Namespace, out: Path, state: State, preset: str, dest: 
           seeds: list[int], bus: list[str], log: Path | None) -> None:  # fmt: skip
     cmd = htd("eval", "--task", args.task, "--checkpoint", str(out / "runs" / preset / "latest"),
               "--episodes", str(len(seeds)), "--seeds", *map(str, seeds), "--json",
-              *_bus_args(args),
+              *bus_args(args),
               *sum((["--set", s] for s in [*args.eval_set, *bus]), []))  # fmt: skip
     _run(state, f"eval/{preset}", cmd, stdout=dest, log=log)
 
 
-def _bus_args(args: argparse.Namespace) -> list[str]:
+def bus_args(args: argparse.Namespace) -> list[str]:
     """`--bus`/`--robot` of `htd results`, passed on to collect and eval (with
     --eval-jobs > 1 each eval's own rendezvous comes after them, so it wins)."""
     robot = ["--robot", args.robot] if getattr(args, "robot", None) else []

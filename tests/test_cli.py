@@ -125,3 +125,10 @@ def test_the_shared_printer(capsys: pytest.CaptureFixture[str]) -> None:
     table = format_result(result).splitlines()
     assert table[0] == "rate_hz: 10.0" and table[1] == "   rows:"
     assert table[2].split() == ["size", "p50"] and table[4].split() == ["8496", "2.0"]
+
+
+def test_results_passes_its_bus_on_to_collect_and_eval() -> None:
+    from htd.results import bus_args
+
+    args = parse_args(["results", "--out", "o", "--robot", "r2", "--bus", "rendezvous=tcp/h:1"])
+    assert bus_args(args) == ["--robot", "r2", "--bus", "rendezvous=tcp/h:1"]
