@@ -11,7 +11,7 @@ import numpy as np
 from common import messages as m
 from common import robot
 from common.bus import BusConfig, ZenohBus
-from services.lbc.metrics import mat_from_xyz, torso_rpy
+from common.spatial import mat_from_xyz, torso_rpy
 from tests.conftest import ROOT, htd_cmd, wait_for
 
 SEGMENT_S = 4.0  # the profile's resample_s

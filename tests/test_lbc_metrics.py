@@ -8,17 +8,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from common import robot
-from services.lbc.kinematics import build_lbc_model, set_state
-from services.lbc.metrics import (
-    Accumulator,
-    mat_from_xyz,
-    quat_to_mat,
-    rot_z,
-    step_errors,
-    torso_height,
-    torso_rpy,
-    xyz_from_mat,
-)
+from common.g1.lbc_model import build_lbc_model, set_state
+from common.spatial import mat_from_xyz, quat_to_mat, rot_z, torso_rpy, xyz_from_mat
+from services.lbc.metrics import Accumulator, step_errors, torso_height
 
 
 def _quat(rot: np.ndarray) -> np.ndarray:

@@ -9,13 +9,14 @@ import numpy as np
 import pytest
 
 from common import robot
+from common.g1.lbc_model import LBCModel, build_lbc_model
+from common.g1.model import G1ModelConfig
+from common.spatial import quat_to_mat, rot_z
 from services.lbc.backend import Proprio
 from services.lbc.bench import ArmMotion
 from services.lbc.commands import NEUTRAL, Command
-from services.lbc.kinematics import LBCModel, build_lbc_model
-from services.lbc.metrics import quat_to_mat, rot_z, step_errors
+from services.lbc.metrics import step_errors
 from services.lbc.model_based import ModelBackendConfig, ModelBasedLBC
-from services.sim.model import ModelConfig
 from services.sim.physics import Physics, PhysicsConfig
 
 
@@ -27,7 +28,7 @@ class Run(NamedTuple):
 
 @pytest.fixture(scope="module")
 def sim() -> Physics:
-    return Physics(PhysicsConfig(model=ModelConfig(fixed_base=False, tactile=False), task=None))
+    return Physics(PhysicsConfig(model=G1ModelConfig(fixed_base=False, tactile=False), task=None))
 
 
 @pytest.fixture(scope="module")

@@ -10,6 +10,7 @@ import pytest
 
 from common import robot
 from common.config import ConfigError
+from common.g1.model import G1ModelConfig
 from common.membus import MemBus
 from common.messages import (
     BASE,
@@ -25,7 +26,6 @@ from services.lbc.backend import Proprio
 from services.lbc.commands import Command
 from services.lbc.metrics import torso_height
 from services.lbc.service import LBCConfig, LBCService
-from services.sim.model import ModelConfig
 from services.sim.physics import Physics, PhysicsConfig
 
 PERIOD_NS = 20_000_000
@@ -95,7 +95,7 @@ class Rig:
 
 @pytest.fixture(scope="module")
 def sim() -> Physics:
-    return Physics(PhysicsConfig(model=ModelConfig(fixed_base=False, tactile=False), task=None))
+    return Physics(PhysicsConfig(model=G1ModelConfig(fixed_base=False, tactile=False), task=None))
 
 
 def test_config_is_checked() -> None:

@@ -10,11 +10,10 @@ import numpy as np
 import pytest
 
 from common import messages as m
-from common import robot
+from common import robot, spatial
 from services.lbc import rl
 from services.lbc.backend import Proprio
 from services.lbc.commands import HIGH, LOW, Command
-from training.lbc import spatial
 from training.lbc.arm_motion import ArmConfig, ArmMotion, load_arm_clips
 from training.lbc.commands import CommandCurriculum, CurriculumConfig
 from training.lbc.env import EnvConfig, LBCEnv, build_training_model

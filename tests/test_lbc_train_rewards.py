@@ -7,9 +7,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from common import robot
-from services.lbc import metrics
-from training.lbc import rewards, spatial
+from common import robot, spatial
+from training.lbc import rewards
 from training.lbc.rewards import RewardConfig
 
 CFG = RewardConfig()
@@ -76,9 +75,9 @@ def test_tracking_is_max_at_the_command(name: str) -> None:
     cmd = np.array([[0.3, -0.2, 0.5, 0.6, 0.2, 0.4, -0.3]])
     rpy = cmd[0, 4:]
     yaw_p = 0.7  # pelvis heading: tracking is measured in its frame
-    r_t = metrics.rot_z(yaw_p) @ metrics.mat_from_xyz(*rpy)
+    r_t = spatial.rot_z(yaw_p) @ spatial.mat_from_xyz(*rpy)
     q_t = _mat_to_quat(r_t)
-    v_world = metrics.rot_z(yaw_p) @ np.array([0.3, -0.2, 0.0])
+    v_world = spatial.rot_z(yaw_p) @ np.array([0.3, -0.2, 0.0])
     match = state(cmd=cmd, base_quat=quat_z(yaw_p)[None], torso_quat=q_t[None],
                   base_lin_vel_w=v_world[None], base_ang_vel_b=np.array([[0.0, 0.0, 0.5]]),
                   torso_height=np.array([0.6]))  # fmt: skip
@@ -217,5 +216,5 @@ def test_batched_rotations_match_the_metrics_module() -> None:
     qp /= np.linalg.norm(qp, axis=1, keepdims=True)
     qt /= np.linalg.norm(qt, axis=1, keepdims=True)
     got = spatial.torso_rpy(qp, qt)
-    want = np.array([metrics.torso_rpy(a, b) for a, b in zip(qp, qt, strict=True)])
+    want = np.array([spatial.torso_rpy(a, b) for a, b in zip(qp, qt, strict=True)])
     np.testing.assert_allclose(got, want, atol=1e-9)

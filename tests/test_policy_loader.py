@@ -14,13 +14,13 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from common import messages as m
+from common.files import sha256_file
 from services.policy.loader import (
     BackgroundLoader,
     Refused,
     dry_run,
     newest_checkpoint,
     read_checkpoint,
-    sha256_file,
 )
 from services.policy.synthetic import observation_messages, random_checkpoint
 from training.models import preset

@@ -14,10 +14,10 @@ from services.retarget.keypoints import named_poses, pinch_keypoints
 
 @pytest.mark.slow
 def test_pinch_closes_in_physics() -> None:
-    from services.sim.model import ModelConfig
+    from common.g1.model import G1ModelConfig
     from services.sim.physics import Physics, PhysicsConfig
 
-    sim = Physics(PhysicsConfig(model=ModelConfig(fixed_base=True, tactile=False), task=None))
+    sim = Physics(PhysicsConfig(model=G1ModelConfig(fixed_base=True, tactile=False), task=None))
     targets = {}
     for side in robot.SIDES:
         rt = HandRetargeter(side)

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from common import robot
-from services.sim.hand import FingerParams, HandParams, hand_tips
-from services.sim.hand_mjcf import hand_spec
-from services.sim.hand_urdf import hand_urdf
+from common.g1.hand import FingerParams, HandParams, hand_tips
+from common.g1.hand_mjcf import hand_spec
+from common.g1.hand_urdf import hand_urdf
 
 
 def test_params_validated() -> None:

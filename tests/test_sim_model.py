@@ -7,23 +7,25 @@ import numpy as np
 import pytest
 
 from common import robot
-from services.sim import meshes
-from services.sim.model import CAMERAS, PHYSICS_DT, ModelConfig, build_model
+from common.g1 import meshes
+from common.g1.cameras import CAMERAS
+from common.g1.model import G1ModelConfig, build_model
+from common.g1.rates import PHYSICS_DT
 from services.sim.tasks import TASKS, make_task
 
 
 @pytest.fixture(scope="module")
 def built() -> tuple[mujoco.MjModel, object]:
-    return build_model(ModelConfig())
+    return build_model(G1ModelConfig())
 
 
 @pytest.mark.parametrize(
     "cfg",
-    [ModelConfig(), ModelConfig(fixed_base=True), ModelConfig(tactile=False, visual_keep=1.0),
-     ModelConfig(substeps=2)],
+    [G1ModelConfig(), G1ModelConfig(fixed_base=True), G1ModelConfig(tactile=False, visual_keep=1.0),
+     G1ModelConfig(substeps=2)],
     ids=["default", "fixed_base", "no_tactile_full_meshes", "substeps2"],
 )  # fmt: skip
-def test_every_model_compiles(cfg: ModelConfig) -> None:
+def test_every_model_compiles(cfg: G1ModelConfig) -> None:
     model, ix = build_model(cfg)
     assert model.opt.timestep == pytest.approx(PHYSICS_DT / cfg.substeps)
     assert model.nu == robot.N_BODY + 2 * robot.N_HAND_ACT
@@ -32,15 +34,15 @@ def test_every_model_compiles(cfg: ModelConfig) -> None:
 
 @pytest.mark.parametrize("task", sorted(TASKS))
 def test_every_task_scene_compiles(task: str) -> None:
-    model, _ = build_model(ModelConfig(), make_task(task))
+    model, _ = build_model(G1ModelConfig(), make_task(task))
     assert model.nbody > 0
 
 
 def test_config_validated() -> None:
     with pytest.raises(ValueError, match="substeps"):
-        ModelConfig(substeps=0)
+        G1ModelConfig(substeps=0)
     with pytest.raises(ValueError, match="visual_keep"):
-        ModelConfig(visual_keep=0.0)
+        G1ModelConfig(visual_keep=0.0)
 
 
 def test_joint_names_and_state_order(built) -> None:
@@ -85,7 +87,7 @@ def _settle(model: mujoco.MjModel, ix, steps: int, hand_q: np.ndarray) -> mujoco
 
 
 def test_coupling_holds_after_stepping() -> None:
-    model, ix = build_model(ModelConfig(fixed_base=True, tactile=False))
+    model, ix = build_model(G1ModelConfig(fixed_base=True, tactile=False))
     data = _settle(model, ix, 200, np.array([0.3, 0.6, 0.9, 1.2, 0.4, 0.8]))
     joints = list(robot.HAND_JOINTS_ONE)
     for hand in ix.hands:
@@ -99,7 +101,7 @@ def test_coupling_holds_after_stepping() -> None:
 
 
 def test_fixed_base_pins_pelvis() -> None:
-    cfg = ModelConfig(fixed_base=True, tactile=False)
+    cfg = G1ModelConfig(fixed_base=True, tactile=False)
     model, ix = build_model(cfg)
     assert not any(model.jnt_type == mujoco.mjtJoint.mjJNT_FREE)
     data = _settle(model, ix, 100, np.zeros(6))
@@ -108,8 +110,8 @@ def test_fixed_base_pins_pelvis() -> None:
 
 def test_noslip_pass_is_configured_on_the_model(built) -> None:
     """The no-slip pass (held grasps, docs/sim.md) is on by default and configurable."""
-    assert built[0].opt.noslip_iterations == ModelConfig().noslip_iterations > 0
-    model, _ = build_model(ModelConfig(noslip_iterations=0, tactile=False))
+    assert built[0].opt.noslip_iterations == G1ModelConfig().noslip_iterations > 0
+    model, _ = build_model(G1ModelConfig(noslip_iterations=0, tactile=False))
     assert model.opt.noslip_iterations == 0
     with pytest.raises(ValueError, match="noslip"):
-        ModelConfig(noslip_iterations=-1)
+        G1ModelConfig(noslip_iterations=-1)

@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 
 from common import robot
+from common.g1 import tactile_pads
+from common.g1.hand import HandParams
+from common.g1.index import make_index
+from common.g1.model import G1ModelConfig, build_model
 from services.sim import tactile
-from services.sim.hand import HandParams
-from services.sim.index import make_index
-from services.sim.model import ModelConfig, build_model
 
 PRESSER_HALF = 0.0012  # [m] half side of the pressing box's face (< the finest pitch)
 
@@ -26,11 +27,11 @@ class _Presser:
 
 @pytest.fixture(scope="module")
 def scene() -> tuple[mujoco.MjModel, mujoco.MjData]:
-    model, _ = build_model(ModelConfig(fixed_base=True), _Presser())
+    model, _ = build_model(G1ModelConfig(fixed_base=True), _Presser())
     return model, mujoco.MjData(model)
 
 
-def _press(model: mujoco.MjModel, data: mujoco.MjData, side: str, pad: tactile.Pad,
+def _press(model: mujoco.MjModel, data: mujoco.MjData, side: str, pad: tactile_pads.Pad,
            depth: float) -> np.ndarray:  # fmt: skip
     """Press `depth` [m] on the pad's middle taxel; return the hand's counts."""
     mujoco.mj_resetData(model, data)
@@ -55,13 +56,13 @@ def _press(model: mujoco.MjModel, data: mujoco.MjData, side: str, pad: tactile.P
 
 def test_layout_matches_robot_constants() -> None:
     for side in robot.SIDES:
-        pads = tactile.pad_layout(HandParams(), side)
+        pads = tactile_pads.pad_layout(HandParams(), side)
         assert [p.patch for p in pads] == list(robot.TACTILE_PATCHES)
         assert sum(p.taxels().shape[0] for p in pads) == robot.N_TAXELS == 1062
 
 
 def test_grids_are_row_major() -> None:
-    pad = tactile.pad_layout(HandParams(), "left")[1]  # pinky nail, 12 x 8
+    pad = tactile_pads.pad_layout(HandParams(), "left")[1]  # pinky nail, 12 x 8
     pts = pad.taxels()
     step_col = pts[1] - pts[0]
     step_row = pts[pad.patch.cols] - pts[0]
@@ -102,7 +103,7 @@ def test_press_is_localised(
 ) -> None:
     model, data = scene
     p = robot.patch(region, name)
-    pad = tactile.pad_layout(HandParams(), side)[robot.TACTILE_PATCHES.index(p)]
+    pad = tactile_pads.pad_layout(HandParams(), side)[robot.TACTILE_PATCHES.index(p)]
     counts = _press(model, data, side, pad, depth=0.0004)
     hit = np.flatnonzero(counts)
     assert hit.size > 0, f"no taxel of {side} {region}/{name} responded"

@@ -6,14 +6,14 @@ import mujoco
 import numpy as np
 import pytest
 
-from services.sim.model import ModelConfig
+from common.g1.model import G1ModelConfig
 from services.sim.physics import Physics, PhysicsConfig
 from services.sim.tasks import InsertT, make_task
 
 
 @pytest.fixture(scope="module")
 def sim() -> Physics:
-    return Physics(PhysicsConfig(model=ModelConfig(fixed_base=True), task="insert_t"))
+    return Physics(PhysicsConfig(model=G1ModelConfig(fixed_base=True), task="insert_t"))
 
 
 def _task(sim: Physics) -> InsertT:

@@ -35,6 +35,8 @@ import numpy as np
 from mcap.reader import make_reader
 
 from common import messages as m
+from common.files import sha256_file
+from common.g1.rates import PHYSICS_HZ
 from common.mcap_format import MESSAGE_ENCODING
 from common.wire import Message, decode_any, text
 from training.models.config import ModelConfig
@@ -44,17 +46,8 @@ from .processor import ACTION_TOPICS, action_features, obs_features, obs_topics,
 log = logging.getLogger(__name__)
 
 CACHE_VERSION: Final = 1
-PHYSICS_HZ: Final = 200
 TOUCH_TOPICS: Final = (m.TACTILE_LEFT, m.TACTILE_RIGHT, m.HAND_FORCE_LEFT, m.HAND_FORCE_RIGHT)
 TIME_KEY: Final = "t_ns"
-
-
-def sha256_file(path: str | os.PathLike[str]) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def suffix_of(topic: str) -> str:

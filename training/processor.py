@@ -32,11 +32,11 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from common import messages as m
+from common.g1.cameras import CAMERA_TOPICS
 from common.robot import N_BODY, TACTILE_MAX
 from common.wire import Message
 from training.models.config import (
     ACT_KEYS,
-    CAMERAS,
     FUTURE_FORCE,
     OBS_HAND_FORCE,
     OBS_PROPRIO_BODY,
@@ -46,8 +46,6 @@ from training.models.config import (
     ModelConfig,
 )
 
-#: Camera batch key -> bus topic.
-CAMERA_TOPICS: Final = dict(zip(CAMERAS, m.CAMERAS, strict=True))
 #: Low-dim keys that get mean/std statistics. future_force uses hand_force's.
 STAT_KEYS: Final = (OBS_PROPRIO_BODY, OBS_PROPRIO_HAND, OBS_HAND_FORCE, *ACT_KEYS)
 STD_FLOOR: Final = 1e-3  # a dimension constant over the training data is only centred

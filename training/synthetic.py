@@ -20,12 +20,10 @@ from mcap.writer import CompressionType, Writer
 
 from common import messages as m
 from common.clock import Schedule
+from common.g1.rates import PHYSICS_HZ, PHYSICS_STEP_NS
 from common.mcap_format import MESSAGE_ENCODING, SCHEMA_ENCODING, schema_bytes
 from common.robot import N_BODY, N_HAND_ACT, N_JOINTS, N_TAXELS, ROBOT
 from common.wire import Message
-
-PHYSICS_HZ = 200
-STEP_NS = 5_000_000
 
 
 class EpisodeWriter:
@@ -121,7 +119,7 @@ def write_synthetic_episode(
         w.write(m.EPISODE, m.EpisodeEvent(event=0, **ev), 0, wall0)
         for s in range(steps + 1):
             t = s / PHYSICS_HZ
-            sim_ns, wall = s * STEP_NS, wall0 + s * STEP_NS
+            sim_ns, wall = s * PHYSICS_STEP_NS, wall0 + s * PHYSICS_STEP_NS
             c = phase(t)  # the commanded phase now
             lag = phase(max(0.0, t - 0.1))  # the body follows 0.1 s behind
             if sched["cmd"].is_tick(s):
@@ -134,7 +132,7 @@ def write_synthetic_episode(
                     w.write(topic, m.Image(rgb=rgb), sim_ns, wall + 4_000_000)
         grasp = float(phase(seconds)[3] > 0)
         end = dict(success=int(grasp), score=grasp, reason=b"done")
-        w.write(m.EPISODE, m.EpisodeEvent(event=1, **ev, **end), steps * STEP_NS)
+        w.write(m.EPISODE, m.EpisodeEvent(event=1, **ev, **end), steps * PHYSICS_STEP_NS)
         meta = {"task": task, "seed": str(seed), "episode": str(seed), "complete": "true"}
         meta.update(success=str(bool(grasp)).lower(), score=repr(grasp), reason="done")
         w.metadata("episode", meta)  # as the recorder writes it

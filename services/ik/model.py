@@ -1,6 +1,6 @@
 """The IK's MuJoCo model: the sim's G1 spec with the robot frame at the world origin.
 
-`build_ik_model()` compiles `services.sim.model.build_spec(ModelConfig(fixed_base=True))`
+`build_ik_model()` compiles `common.g1.model.build_spec(G1ModelConfig(fixed_base=True))`
 (the same G1, hands and joint limits the sim uses) with three changes that only the IK sees:
 
 - the pelvis sits at the world origin, so world coordinates *are* the robot frame (the
@@ -20,7 +20,7 @@ import mujoco
 import numpy as np
 
 from common import robot
-from services.sim.model import ModelConfig, build_spec, strip_fingers
+from common.g1.model import G1ModelConfig, build_spec, strip_fingers
 
 #: The controlled frame of each arm: the hand's palm frame H (see docs/sim.md).
 WRIST_BODY = {side: f"{side}_hand_palm_link" for side in robot.SIDES}
@@ -52,11 +52,11 @@ def _collision_geoms(model: mujoco.MjModel, bodies: list[str]) -> tuple[int, ...
     )
 
 
-def build_ik_model(cfg: ModelConfig | None = None) -> IKModel:
+def build_ik_model(cfg: G1ModelConfig | None = None) -> IKModel:
     """Compile the IK model (about 1 s, visual meshes are cached per process)."""
-    cfg = cfg or ModelConfig(fixed_base=True, tactile=False)
+    cfg = cfg or G1ModelConfig(fixed_base=True, tactile=False)
     if not cfg.fixed_base:
-        raise ValueError("build_ik_model needs ModelConfig(fixed_base=True)")
+        raise ValueError("build_ik_model needs G1ModelConfig(fixed_base=True)")
     spec = build_spec(cfg)
     strip_fingers(spec)
     spec.body("pelvis").pos = (0.0, 0.0, 0.0)

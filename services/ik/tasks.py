@@ -32,6 +32,7 @@ import numpy as np
 import qpsolvers
 
 from common import robot
+from common.spatial import quat_to_mat
 
 from .model import IKModel
 
@@ -207,18 +208,6 @@ def wrist_errors(
     r_tgt = rot if rot.ndim == 3 else quat_to_mat(rot)
     cos = (np.einsum("kij,kij->k", r_tgt, r_cur) - 1.0) / 2.0
     return pe, np.arccos(np.clip(cos, -1.0, 1.0))
-
-
-def quat_to_mat(quat: np.ndarray) -> np.ndarray:
-    """(k, 4) unit w x y z -> (k, 3, 3) rotation matrices."""
-    w, x, y, z = quat.T
-    return np.stack(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    ).transpose(2, 0, 1)
 
 
 def _as_slice(idx: np.ndarray) -> slice | np.ndarray:

@@ -24,12 +24,14 @@ import numpy as np
 
 from common import robot
 from common.config import ConfigError, parse_overrides
+from common.g1.rates import PHYSICS_PER_CONTROL
+from common.spatial import min_jerk
 
 from .backend import Backend, Proprio
 from .commands import HIGH, LOW, Command, sample_command
 from .metrics import METRICS, Accumulator, StepErrors, step_errors
 
-STEPS_PER_TICK = 4  # 200 Hz physics / 50 Hz control
+STEPS_PER_TICK = PHYSICS_PER_CONTROL  # 200 Hz physics / 50 Hz control
 
 
 class BenchArgs(NamedTuple):
@@ -65,7 +67,7 @@ class ArmMotion:
         while t - self.t0 >= self.period:
             self.a, self.b, self.t0 = self.b, self._draw(), self.t0 + self.period
         s = (t - self.t0) / self.period
-        return self.a + (self.b - self.a) * (10 * s**3 - 15 * s**4 + 6 * s**5)
+        return self.a + (self.b - self.a) * min_jerk(s)
 
 
 def make_backend(
@@ -97,15 +99,15 @@ def _draw_command(rng: np.random.Generator, velocity: str) -> Command:
 
 def free_base_sim() -> Any:
     """A fresh free-base Physics (no tactile, no task), as every bench robot uses."""
-    from services.sim.model import ModelConfig
+    from common.g1.model import G1ModelConfig
     from services.sim.physics import Physics, PhysicsConfig
 
-    return Physics(PhysicsConfig(model=ModelConfig(fixed_base=False, tactile=False), task=None))
+    return Physics(PhysicsConfig(model=G1ModelConfig(fixed_base=False, tactile=False), task=None))
 
 
 def lbc_model(backend: str) -> Any:
     """The model backend's kinematic model (shared by a worker's robots); None for rl."""
-    from .kinematics import build_lbc_model
+    from common.g1.lbc_model import build_lbc_model
 
     return build_lbc_model() if backend == "model" else None
 

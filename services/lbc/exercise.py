@@ -55,7 +55,7 @@ class ExerciseService(Service[ExerciseConfig]):
     config_type = ExerciseConfig
 
     def setup(self) -> None:
-        from .kinematics import build_lbc_model
+        from common.g1.lbc_model import build_lbc_model
 
         c = self.cfg
         m = build_lbc_model().model

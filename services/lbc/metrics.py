@@ -18,49 +18,9 @@ from typing import Final, NamedTuple
 
 import numpy as np
 
+from common.spatial import heading, quat_to_mat, rot_z, torso_rpy, wrap
+
 METRICS: Final = ("E_v", "E_w", "E_h", "E_yaw", "E_pitch", "E_roll")
-
-
-def quat_to_mat(q: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation matrix of a unit quaternion w x y z."""
-    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])  # fmt: skip
-
-
-def rot_z(angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def heading(rot: np.ndarray) -> float:
-    """Yaw of a rotation's x axis projected on the horizontal plane, [rad]."""
-    return float(np.arctan2(rot[1, 0], rot[0, 0]))
-
-
-def mat_from_xyz(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """R = Rx(roll) Ry(pitch) Rz(yaw): intrinsic XYZ Euler angles."""
-    cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
-    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
-    return rx @ ry @ rot_z(yaw)
-
-
-def xyz_from_mat(rot: np.ndarray) -> tuple[float, float, float]:
-    """Intrinsic XYZ Euler angles (roll, pitch, yaw) of R = Rx Ry Rz, pitch in [-pi/2, pi/2]."""
-    pitch = float(np.arcsin(np.clip(rot[0, 2], -1.0, 1.0)))
-    roll = float(np.arctan2(-rot[1, 2], rot[2, 2]))
-    yaw = float(np.arctan2(-rot[0, 1], rot[0, 0]))
-    return roll, pitch, yaw
-
-
-def torso_rpy(pelvis_quat: np.ndarray, torso_quat: np.ndarray) -> tuple[float, float, float]:
-    """Torso (roll, pitch, yaw) in the pelvis heading frame, intrinsic XYZ, [rad]."""
-    r_p, r_t = quat_to_mat(pelvis_quat), quat_to_mat(torso_quat)
-    return xyz_from_mat(rot_z(heading(r_p)).T @ r_t)
 
 
 class StepErrors(NamedTuple):
@@ -91,14 +51,10 @@ def step_errors(
         E_v=float(np.hypot(v_h[0] - cmd[0], v_h[1] - cmd[1])),
         E_w=float(abs(w_world[2] - cmd[2])),
         E_h=float(abs(torso_height - cmd[3])),
-        E_yaw=float(abs(_wrap(yaw - cmd[6]))),
-        E_pitch=float(abs(_wrap(pitch - cmd[5]))),
-        E_roll=float(abs(_wrap(roll - cmd[4]))),
+        E_yaw=float(abs(wrap(yaw - cmd[6]))),
+        E_pitch=float(abs(wrap(pitch - cmd[5]))),
+        E_roll=float(abs(wrap(roll - cmd[4]))),
     )
-
-
-def _wrap(a: float) -> float:
-    return float((a + np.pi) % (2 * np.pi) - np.pi)
 
 
 class Accumulator:

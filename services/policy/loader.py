@@ -20,7 +20,6 @@ refusal.
 from __future__ import annotations
 
 import gc
-import hashlib
 import json
 import logging
 import os
@@ -36,6 +35,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
+from common.files import sha256_file
 from common.wire import Message
 from training.models import HTD, Actor, ModelConfig, load_checkpoint
 from training.models.checkpoint import CONFIG_FILE, FORMAT, WEIGHTS_FILE
@@ -105,14 +105,6 @@ def resolve(path: str | Path) -> Path:
     if not (p / CONFIG_FILE).exists() and (p / "latest").exists():
         p = p / "latest"
     return p.resolve()
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(1 << 20):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _jsonable(x: Any) -> Any:

@@ -28,7 +28,7 @@ import mujoco
 import numpy as np
 
 from common import robot
-from services.sim.hand_mjcf import hand_spec
+from common.g1.hand_mjcf import hand_spec
 
 from .dexpilot import TIP_FINGERS, DexPilotParams, HandRetargeter, low_pass
 from .keypoints import TIP_INDEX, named_poses, sequence

@@ -3,7 +3,7 @@
     rt = HandRetargeter("left", DexPilotParams())
     q6 = rt.retarget(keypoints)      # (21, 3) wrist frame [m] -> (6,) HAND_ACTUATORS order
 
-The URDF comes from `services.sim.hand_urdf.hand_urdf` (same links as the sim's MJCF),
+The URDF comes from `common.g1.hand_urdf.hand_urdf` (same links as the sim's MJCF),
 written to a cache directory. The optimizer is dex-retargeting's `DexPilotOptimizer`
 (vectors wrist->tip and tip->tip of thumb, index, middle, ring, little; thumb-finger
 vectors shorter than `project_dist` are pulled to ~0 so pinches close). Its objective is
@@ -28,8 +28,8 @@ from dex_retargeting.optimizer import DexPilotOptimizer
 from dex_retargeting.robot_wrapper import RobotWrapper
 
 from common import robot
-from services.sim.hand import HandParams
-from services.sim.hand_urdf import hand_urdf
+from common.g1.hand import HandParams
+from common.g1.hand_urdf import hand_urdf
 
 log = logging.getLogger("htd.retarget")
 

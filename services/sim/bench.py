@@ -65,7 +65,8 @@ def run_bench(seconds_budget: float = 30.0) -> dict[str, Any]:
     import mujoco
     import numpy as np
 
-    from .model import CAMERAS
+    from common.g1.cameras import CAMERAS
+
     from .physics import Physics, PhysicsConfig
 
     sim = Physics(PhysicsConfig(task="insert_t"))

@@ -18,9 +18,10 @@ import mujoco
 import numpy as np
 
 from common import robot
+from common.g1.model import G1ModelConfig, build_model
+from common.g1.rates import PHYSICS_DT
 
 from . import tactile
-from .model import PHYSICS_DT, ModelConfig, build_model
 from .render import CameraRig, RenderConfig
 from .state import SimState, TargetStats, read_state
 from .tasks import Task, make_task
@@ -40,7 +41,7 @@ class PhysicsConfig:
     max_qvel: any |qvel| above this [rad/s or m/s] counts as unstable.
     """
 
-    model: ModelConfig = field(default_factory=ModelConfig)
+    model: G1ModelConfig = field(default_factory=G1ModelConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     tactile: tactile.TactileConfig = field(default_factory=tactile.TactileConfig)
     task: str | None = "insert_t"

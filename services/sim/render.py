@@ -1,7 +1,7 @@
 """Offscreen rendering of the four robot cameras (head stereo pair, one wrist camera a hand).
 
 Speed on a CPU-only (llvmpipe) OpenGL: shadows, reflections, skybox and multisampling are
-off, the visual meshes are decimated when the model is built (services.sim.meshes), and
+off, the visual meshes are decimated when the model is built (common.g1.meshes), and
 `render_all` draws every camera into its own viewport of one framebuffer after a single
 scene update, then reads all pixels back at once.
 
@@ -19,7 +19,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from .model import CAMERAS
+from common.g1.cameras import CAMERAS
 
 
 @dataclass(frozen=True)

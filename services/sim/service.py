@@ -26,10 +26,12 @@ import numpy as np
 from common import messages as m
 from common.clock import LockstepDriver, RateClock, Schedule
 from common.config import ConfigError
+from common.g1.cameras import CAMERA_TOPICS, CAMERAS
+from common.g1.model import G1ModelConfig
+from common.g1.rates import PHYSICS_HZ, PHYSICS_STEP_NS
 from common.service import Input, Service, ServiceConfig
 from common.wire import text
 
-from .model import CAMERAS, ModelConfig
 from .physics import Physics, PhysicsConfig
 from .render import RenderConfig
 from .state import SimState
@@ -37,7 +39,6 @@ from .tasks import TASKS
 
 log = logging.getLogger("htd.sim")
 
-CAMERA_TOPICS = {t.suffix.split("/")[1]: t for t in m.CAMERAS}
 #: the scenes `task` (config and reset requests) may name: the tasks, and "none", the
 #: robot alone on the floor
 SCENES = (*sorted(TASKS), "none")
@@ -72,8 +73,10 @@ class SimConfig(ServiceConfig):
         bad = [c for c in self.cameras if c not in CAMERAS]
         if bad:
             raise ConfigError(f"cameras: {bad} unknown; valid: {', '.join(CAMERAS)}")
-        if self.physics_hz != 200:
-            raise ConfigError("physics_hz: the sim's physics runs at 200 Hz; valid: 200")
+        if self.physics_hz != PHYSICS_HZ:
+            raise ConfigError(
+                f"physics_hz: the sim's physics runs at {PHYSICS_HZ} Hz; valid: {PHYSICS_HZ}"
+            )
         if self.camera_hz <= 0 or self.camera_hz > self.physics_hz:
             raise ConfigError(f"camera_hz: {self.camera_hz} must be in (0, {self.physics_hz}]")
         if self.episodes < 0:
@@ -89,7 +92,7 @@ class SimService(Service[SimConfig]):
         cfg = self.cfg
         self.physics = Physics(
             PhysicsConfig(
-                model=ModelConfig(fixed_base=cfg.fixed_base),
+                model=G1ModelConfig(fixed_base=cfg.fixed_base),
                 render=RenderConfig(width=cfg.width, height=cfg.height),
                 task=None if cfg.task == "none" else cfg.task,
             )
@@ -176,7 +179,7 @@ class SimService(Service[SimConfig]):
     def sim_step(self) -> None:
         """One physics step with everything around it (public for tests)."""
         s = self.step_index
-        sim_ns = s * 5_000_000
+        sim_ns = s * PHYSICS_STEP_NS
         self._tick = self._tick._replace(sim_ns=sim_ns, wall_ns=time.time_ns(), step=s)
         if self.state_sched.is_tick(s):
             self.ticks += 1
@@ -188,7 +191,7 @@ class SimService(Service[SimConfig]):
                 self.missing[name] = self.missing.get(name, 0) + 1
         else:
             self._msgs.clock.step[...] = s
-            self._msgs.clock.dt_ns[...] = 5_000_000
+            self._msgs.clock.dt_ns[...] = PHYSICS_STEP_NS
             self.publish(m.CLOCK, self._msgs.clock)
         self._apply_targets()
         healthy = self.physics.step()
@@ -289,7 +292,7 @@ class SimService(Service[SimConfig]):
             score=self.physics.score() if event == 1 else 0.0,
             reason=reason.encode(),
         )
-        self.publish(m.EPISODE, ev, self.step_index * 5_000_000)
+        self.publish(m.EPISODE, ev, self.step_index * PHYSICS_STEP_NS)
 
     # -- publishing -------------------------------------------------------------------------
 

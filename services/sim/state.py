@@ -8,9 +8,9 @@ import mujoco
 import numpy as np
 
 from common import robot
+from common.g1.index import RobotIndex
 
 from . import tactile
-from .index import RobotIndex
 
 
 def _zeros() -> dict[str, int]:

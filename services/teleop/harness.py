@@ -26,11 +26,10 @@ from scipy.spatial.transform import Rotation
 
 from common import messages as m
 from common.bus import BusConfig
+from common.g1.rates import PHYSICS_DT, PHYSICS_PER_CONTROL
 from common.membus import MemBus
 from common.service import Service, Tick
-
-PHYS_PER_TICK = 4  # 200 Hz physics, 50 Hz services
-TICK_NS = 20_000_000
+from common.spatial import quat_yaw
 
 
 @dataclass
@@ -42,10 +41,6 @@ class EpisodeResult:
     t_end: float
     reason: str
     log: list[str] = field(default_factory=list)
-
-
-def _yaw(q: np.ndarray) -> float:
-    return float(Rotation.from_quat(q, scalar_first=True).as_euler("ZYX")[0])
 
 
 class Harness:
@@ -138,7 +133,7 @@ class Harness:
             hand_right=None if hand is None else hand.q[1],
         )
         ok = True
-        for _ in range(PHYS_PER_TICK):
+        for _ in range(PHYSICS_PER_CONTROL):
             ok = self.physics.step() and ok
             self.step += 1
         self.n += 1
@@ -186,7 +181,7 @@ class Harness:
             f"t={t:5.2f} {phase:8s} palm_r=({p[0]:+.3f},{p[1]:+.3f},{p[2]:+.3f}) "
             f"cmd_r=({cp[0]:+.3f},{cp[1]:+.3f},{cp[2]:+.3f}) err={err * 1e3:5.1f}mm "
             f"rot={np.rad2deg(rerr):4.1f}deg block_w=({bp[0]:.3f},{bp[1]:+.3f},{bp[2]:.3f}) "
-            f"yaw={_yaw(d.xquat[self.block]):+.2f} base=({base[0]:+.3f},{base[1]:+.3f},"
+            f"yaw={quat_yaw(d.xquat[self.block]):+.2f} base=({base[0]:+.3f},{base[1]:+.3f},"
             f"{base[2]:.3f}) hand={np.round(hand, 2).tolist()} score={self.physics.score():.1f}"
             f" contacts={self.contacts()}"
         )
@@ -230,9 +225,9 @@ class Harness:
         phase = ""
         reason = "timeout"
         while True:
-            t = self.step * 0.005
+            t = self.step * PHYSICS_DT
             healthy = self.tick()
-            t = self.step * 0.005
+            t = self.step * PHYSICS_DT
             now = getattr(op, "phase", "")
             if now != phase:
                 if verbose or render_dir is not None:

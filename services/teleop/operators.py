@@ -15,6 +15,7 @@ from typing import Any, Protocol
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from common.spatial import min_jerk
 from services.retarget.keypoints import HandPose, keypoints, named_poses
 
 from .mapping import (
@@ -57,11 +58,6 @@ def _hand_quat(fingers_dir: np.ndarray, palm_normal: np.ndarray) -> np.ndarray:
     z /= np.linalg.norm(z)
     y = np.cross(z, x)
     return Rotation.from_matrix(np.column_stack([x, y, z])).as_quat(scalar_first=True)
-
-
-def _min_jerk(s: float) -> float:
-    s = min(max(s, 0.0), 1.0)
-    return s**3 * (10 - 15 * s + 6 * s * s)
 
 
 def world_to_robot(p_w: np.ndarray, base_pos: np.ndarray, base_quat: np.ndarray) -> np.ndarray:
@@ -148,10 +144,6 @@ class InsertTPlan:
     @property
     def marks(self) -> np.ndarray:
         return np.cumsum([getattr(self, k) for k in PHASES])
-
-
-def _yaw_of(q: np.ndarray) -> float:
-    return float(Rotation.from_quat(q, scalar_first=True).as_euler("ZYX")[0])
 
 
 class ScriptedInsertT:
@@ -254,20 +246,20 @@ class ScriptedInsertT:
             if ph == "home":
                 return home_p, home_r, 0.0, 0.0
             if ph == "reach":
-                s = _min_jerk((t - mk[0]) / p.reach)
+                s = min_jerk((t - mk[0]) / p.reach)
                 rot = Rotation.concatenate([home_r, g_r])
                 from scipy.spatial.transform import Slerp
 
                 r = Slerp([0.0, 1.0], rot)(s)
                 return home_p + s * (g_p + up - home_p), r, 0.0, s * yaw_grasp
             if ph == "descend":
-                s = _min_jerk((t - mk[1]) / p.descend)
+                s = min_jerk((t - mk[1]) / p.descend)
                 # pre-shape: the thumb rotates under the palm (behind the stem) on the way down
                 return g_p + (1 - s) * up, g_r, -s, yaw_grasp
             self._grasp = (g_p, g_r)
         g_p, g_r = self._grasp
         if ph == "close":
-            return g_p, g_r, _min_jerk((t - mk[2]) / (0.8 * p.close)), yaw_grasp
+            return g_p, g_r, min_jerk((t - mk[2]) / (0.8 * p.close)), yaw_grasp
         if self._grip is None:
             # the hand target in the block frame, as the block is held now
             b_p, b_r = block
@@ -278,10 +270,10 @@ class ScriptedInsertT:
         over = s_p + s_r.apply(rel_p) + up
         over_r = s_r * rel_r
         if ph == "lift":
-            s = _min_jerk((t - mk[3]) / p.lift)
+            s = min_jerk((t - mk[3]) / p.lift)
             return g_p + s * (lifted - g_p), g_r, 1.0, yaw_grasp
         if ph == "carry":
-            s = _min_jerk((t - mk[4]) / p.carry)
+            s = min_jerk((t - mk[4]) / p.carry)
             from scipy.spatial.transform import Slerp
 
             r = Slerp([0.0, 1.0], Rotation.concatenate([g_r, over_r]))(s)
@@ -305,7 +297,7 @@ class ScriptedInsertT:
                         self._zg = max(0.0, self._zg - p.descend_rate * dt)
                     z_goal = self._zg
                 else:
-                    z_goal = p.clear_z * (1.0 - _min_jerk((s - p.hover) / (1.0 - p.hover)))
+                    z_goal = p.clear_z * (1.0 - min_jerk((s - p.hover) / (1.0 - p.hover)))
                 err[2] += z_goal - p.press
                 k = p.correct_gain * dt
                 self._corr[:2] += k * err[:2]
@@ -327,9 +319,9 @@ class ScriptedInsertT:
             if ph == "lower":
                 return pos, rot, 1.0, yaw_place
             if ph == "release":
-                c = 1.0 - _min_jerk((t - mk[6]) / (0.7 * p.release))
+                c = 1.0 - min_jerk((t - mk[6]) / (0.7 * p.release))
                 return pos, rot, c, yaw_place
-            s = _min_jerk((t - mk[7]) / p.retreat)
+            s = min_jerk((t - mk[7]) / p.retreat)
             return pos + s * up, rot, 0.0, yaw_place
         raise AssertionError(ph)
 

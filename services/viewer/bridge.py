@@ -25,6 +25,7 @@ import numpy as np
 import rerun as rr
 
 from common import messages as M
+from common import spatial
 from common.config import ConfigError
 from common.robot import (
     BODY_JOINTS,
@@ -140,8 +141,8 @@ def region_sums(counts: np.ndarray) -> np.ndarray:
 def base_velocity(base: M.BaseState) -> np.ndarray:
     """(vx, vy, wz): pelvis velocity in the heading frame [m/s] and world yaw rate [rad/s],
     as the LBC's tracking metrics measure them."""
-    r_p = metrics.quat_to_mat(base.quat)
-    v_h = metrics.rot_z(metrics.heading(r_p)).T @ np.asarray(base.lin_vel)
+    r_p = spatial.quat_to_mat(base.quat)
+    v_h = spatial.rot_z(spatial.heading(r_p)).T @ np.asarray(base.lin_vel)
     w = r_p @ np.asarray(base.ang_vel)
     return np.array([v_h[0], v_h[1], w[2]])
 
@@ -296,9 +297,7 @@ class Bridge:
             )
             self.scalars("plots/height/torso", h)
         self.scalars("plots/base_vel/measured", base_velocity(msg))
-        self.scalars(
-            "plots/torso_rpy/measured", np.array(metrics.torso_rpy(msg.quat, msg.torso_quat))
-        )
+        self.scalars("plots/torso_rpy/measured", spatial.torso_rpy(msg.quat, msg.torso_quat))
 
     def on_tactile(self, suffix: str, msg: M.Tactile) -> None:
         side = suffix.rsplit("/", 1)[1]

@@ -17,8 +17,8 @@ import mujoco
 import numpy as np
 import rerun as rr
 
+from common.g1.index import RobotIndex
 from common.robot import N_JOINTS
-from services.sim.index import RobotIndex
 
 log = logging.getLogger("htd.viewer")
 
@@ -103,10 +103,10 @@ class RobotVisual:
 
     @classmethod
     def build(cls) -> RobotVisual:
-        """The sim's default model (services.sim.model.build_model), without tactile."""
-        from services.sim.model import ModelConfig, build_model
+        """The sim's default model (common.g1.model.build_model), without tactile."""
+        from common.g1.model import G1ModelConfig, build_model
 
-        model, index = build_model(ModelConfig(tactile=False))
+        model, index = build_model(G1ModelConfig(tactile=False))
         return cls(model, index)
 
     def log_static(self, rec: rr.RecordingStream) -> int:

@@ -17,10 +17,9 @@ from collections.abc import Iterator
 import numpy as np
 
 from common import messages as M
+from common.g1.rates import PHYSICS_STEP_NS as TICK_NS
 from common.robot import N_HAND_ACT, N_JOINTS, N_TAXELS, TACTILE_MAX, patch
 from common.wire import Message
-
-TICK_NS = 5_000_000  # 200 Hz
 
 
 def frame(k: int) -> list[tuple[M.Topic, Message]]:

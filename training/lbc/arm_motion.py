@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from common import robot
+from common.spatial import min_jerk
 
 log = logging.getLogger(__name__)
 
@@ -70,10 +71,6 @@ def load_arm_clips(source: str | Path, rate_hz: float = 50.0) -> list[np.ndarray
     return clips
 
 
-def _min_jerk(s: np.ndarray) -> np.ndarray:
-    return 10 * s**3 - 15 * s**4 + 6 * s**5
-
-
 class ArmMotion:
     """Arm targets for N robots; `reset(ids)` at episode starts, `step()` every 50 Hz tick."""
 
@@ -112,7 +109,7 @@ class ArmMotion:
     def current(self) -> np.ndarray:
         """(N, 14) arm targets now."""
         s = np.clip(self.t / self.period, 0.0, 1.0)[:, None]
-        out = self.a + (self.b - self.a) * _min_jerk(s)
+        out = self.a + (self.b - self.a) * min_jerk(s)
         for i in np.flatnonzero(self.clip >= 0):
             clip = self.clips[self.clip[i]]
             out[i] = clip[self.frame[i] % len(clip)]

@@ -39,16 +39,15 @@ from typing import Any, Final
 import mujoco
 import numpy as np
 
-from common import robot
+from common import robot, spatial
+from common.g1.rates import CONTROL_DT, PHYSICS_PER_CONTROL
 
-from . import rewards, spatial
+from . import rewards
 from .arm_motion import ArmConfig, ArmMotion, load_arm_clips
 from .commands import CommandCurriculum, CurriculumConfig
-from .physics import PHYSICS, Layout, Physics, make_physics, resolve_threads
+from .physics import PHYSICS, BatchPhysics, Layout, make_physics, resolve_threads
 from .randomization import RandomizationConfig, Randomizer
 
-CONTROL_DT: Final = 0.02
-DECIMATION: Final = 4  # physics steps per control step (200 Hz / 50 Hz)
 ACTION_SCALE: Final = 0.25
 TEACHER_OBS: Final = 60
 PRIVILEGED_OBS: Final = 11
@@ -59,7 +58,7 @@ KNEES: Final = ("left_knee_link", "right_knee_link")
 
 @dataclass(frozen=True)
 class EnvConfig:
-    """num_envs robots; hands: "rigid" = services.lbc.kinematics' model (fingers welded,
+    """num_envs robots; hands: "rigid" = common.g1.lbc_model's model (fingers welded,
     nv 35, ~2x faster) or "sim" = the sim service's model (actuated fingers held open).
 
     episode_s / resample_s: episode length and command hold time [s]; contact_thr: foot
@@ -112,12 +111,12 @@ class EnvConfig:
 def build_training_model(hands: str) -> mujoco.MjModel:
     """The G1 the robots share (the sim's masses, gains, effort and joint limits)."""
     if hands == "rigid":
-        from services.lbc.kinematics import build_lbc_model
+        from common.g1.lbc_model import build_lbc_model
 
         return build_lbc_model(margin=(0.0,) * robot.N_LOWER).model
-    from services.sim.model import ModelConfig, build_model
+    from common.g1.model import G1ModelConfig, build_model
 
-    return build_model(ModelConfig(fixed_base=False, tactile=False), None)[0]
+    return build_model(G1ModelConfig(fixed_base=False, tactile=False), None)[0]
 
 
 class LBCEnv:
@@ -130,7 +129,7 @@ class LBCEnv:
         self.model = m = model if model is not None else build_training_model(cfg.hands)
         self._scratch = mujoco.MjData(m)  # initial poses (kinematics only)
         self._index(m)
-        self.physics: Physics = make_physics(cfg.physics, m, n, self.layout, cfg.max_qvel,
+        self.physics: BatchPhysics = make_physics(cfg.physics, m, n, self.layout, cfg.max_qvel,
                                              cfg.device, cfg.physics_threads)  # fmt: skip
         self.randomizer = Randomizer(cfg.randomization, m, n, self.lower_act,
                                      np.array([self.pelvis, self.torso]))  # fmt: skip
@@ -269,7 +268,8 @@ class LBCEnv:
         return obs, reward.astype(np.float32), done, info
 
     def _physics(self, target: np.ndarray, arms: np.ndarray, push: np.ndarray) -> None:
-        """One control step of the physics engine: targets, arms, pushes, DECIMATION steps."""
+        """One control step of the physics engine: targets, arms, pushes, PHYSICS_PER_CONTROL
+        physics steps."""
         m, cfg = self.model, self.cfg
         kick = self.rng.uniform(-1, 1, size=(self.n, 2)) * cfg.randomization.push_vel
         pushes = cfg.randomization.enabled and cfg.randomization.push_vel > 0
@@ -279,7 +279,7 @@ class LBCEnv:
         if len(self.finger_act):
             ctrl[:, self.finger_act] = m.actuator_ctrlrange[self.finger_act, 0]
         kicks = np.where(push[:, None], kick, 0.0) if pushes and push.any() else None
-        self.physics.step(ctrl, kicks, DECIMATION)
+        self.physics.step(ctrl, kicks, PHYSICS_PER_CONTROL)
 
     # the engine's gathered arrays (physics.py)
     qpos = property(lambda self: self.physics.qpos)

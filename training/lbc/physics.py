@@ -78,7 +78,7 @@ def env_contact_force(layout: Layout, model: mujoco.MjModel, world: np.ndarray,
     return out
 
 
-class Physics(Protocol):
+class BatchPhysics(Protocol):
     """What `LBCEnv` needs of a physics engine (see the module docstring for the arrays)."""
 
     n: int
@@ -368,7 +368,7 @@ class WarpPhysics(_Arrays):
 
 
 def make_physics(name: str, m: mujoco.MjModel, n: int, layout: Layout, max_qvel: float,
-                 device: str, threads: int = 1) -> Physics:  # fmt: skip
+                 device: str, threads: int = 1) -> BatchPhysics:  # fmt: skip
     """threads: `MujocoPhysics`' threads (0 = all cores); "warp" ignores it."""
     if name == "mujoco":
         if device != "cpu":

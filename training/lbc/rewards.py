@@ -28,7 +28,7 @@ from typing import Final
 
 import numpy as np
 
-from . import spatial
+from common import spatial
 
 State = Mapping[str, np.ndarray]
 

@@ -19,9 +19,9 @@ import typing
 from dataclasses import dataclass
 from typing import Any, Final
 
+from common.g1.cameras import CAMERAS
 from common.robot import N_TAXELS
 
-CAMERAS: Final = ("head_left", "head_right", "wrist_left", "wrist_right")
 OBS_PROPRIO_BODY: Final = "proprio_body"
 OBS_PROPRIO_HAND: Final = "proprio_hand"
 OBS_HAND_FORCE: Final = "hand_force"

@@ -15,7 +15,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from ..model import CONAFFINITY_ENV, CONTYPE_ENV
+from common.g1.model import CONAFFINITY_ENV, CONTYPE_ENV
+
 from .base import Task
 
 

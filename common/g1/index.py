@@ -9,7 +9,7 @@ import numpy as np
 
 from common import robot
 
-from .tactile import depth_addresses
+from .tactile_pads import depth_addresses
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,9 @@
 """The LBC's own MuJoCo model: the sim's G1 (same spec, masses and limits) with rigid hands.
 
-`build_lbc_model()` compiles `services.sim.model.build_spec` with a free base and removes
+`build_lbc_model()` compiles `common.g1.model.build_spec` with a free base and removes
 the 24 finger joints, their couplings and every sensor, so qpos = 7 (free base) + 29 body
-joints and nv = 35. The hands' masses stay (fingers rigid, open).
+joints and nv = 35. The hands' masses stay (fingers rigid, open). The model-based LBC and
+the LBC training env (`hands="rigid"`) both use it.
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ import mujoco
 import numpy as np
 
 from common import robot
-from services.sim.model import ModelConfig, build_spec, strip_fingers
+
+from .model import G1ModelConfig, build_spec, strip_fingers
 
 FEET = ("left_ankle_roll_link", "right_ankle_roll_link")
 
@@ -59,7 +61,7 @@ LOWER_MARGIN: Final = (*(0.05, 0.05, 0.05, 0.1, 0.1, 0.05) * 2, 0.05, 0.03, 0.03
 def build_lbc_model(margin: tuple[float, ...] = LOWER_MARGIN) -> LBCModel:
     """Compile the LBC model (about 1 s; visual meshes are cached per process). The 15
     lower joints' ranges are shrunk by `margin` [rad] on each side."""
-    spec = build_spec(ModelConfig(fixed_base=False, tactile=False))
+    spec = build_spec(G1ModelConfig(fixed_base=False, tactile=False))
     strip_fingers(spec)
     model = spec.compile()
     ids = [model.joint(n).id for n in robot.BODY_JOINTS]

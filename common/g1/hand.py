@@ -1,8 +1,8 @@
 """The Inspire RH56DFTP-style hand, generated from the project's own parameters.
 
 The hand is described once, as a list of `Link`s (a kinematic tree of boxes), by
-`hand_links(params, side)`; the MJCF builder (`services.sim.hand_mjcf.add_hand`) and the URDF
-emitter (`services.sim.hand_urdf.hand_urdf`) both read that list, so the two agree by
+`hand_links(params, side)`; the MJCF builder (`common.g1.hand_mjcf.add_hand`) and the URDF
+emitter (`common.g1.hand_urdf.hand_urdf`) both read that list, so the two agree by
 construction.
 
 Hand frame H (the frame of `{side}_hand_palm_link`): x along the fingers (distal), z out of the

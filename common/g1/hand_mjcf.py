@@ -1,6 +1,6 @@
 """MJCF (MjSpec) of the generated hand: bodies, joints, boxes, couplings, actuators, sensors.
 
-Reads the kinematic description of `services.sim.hand`; see there for frames and units.
+Reads the kinematic description of `common.g1.hand`; see there for frames and units.
 """
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ import mujoco
 from common import robot
 
 from .hand import HandParams, Quat, Vec3, hand_links, hand_tips, joint_name
+from .rates import PHYSICS_DT
 
 # Collision classes: hand geoms touch the world and objects but not each other or the body.
 CONTYPE_HAND, CONAFFINITY_HAND = 2, 0
@@ -102,6 +103,6 @@ def hand_spec(side: str, params: HandParams | None = None) -> mujoco.MjSpec:
     """A stand-alone spec of one hand with H fixed at the world origin (for tests and tools)."""
     spec = mujoco.MjSpec()
     spec.compiler.degree = False
-    spec.option.timestep = 0.005
+    spec.option.timestep = PHYSICS_DT
     add_hand(spec, spec.worldbody, side, params or HandParams())
     return spec
