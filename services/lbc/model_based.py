@@ -319,10 +319,10 @@ class ModelBasedLBC:
 
     def _frame_yaw(self, d: mujoco.MjData) -> float:
         """Yaw of the frame the torso command is given in: the pelvis heading of `d` (the
-        metric's frame, metrics.torso_rpy) when `pelvis_frame`, else the feet heading."""
+        metric's frame, spatial.torso_rpy) when `pelvis_frame`, else the feet heading."""
         if not self.cfg.pelvis_frame:
             return float(self.yaw0)
-        return heading(d.xmat[self.lm.pelvis].reshape(3, 3))
+        return float(heading(d.xmat[self.lm.pelvis].reshape(3, 3)))
 
     def _torso_target(self, correction: np.ndarray, frame_yaw: float) -> np.ndarray:
         """World rotation of the torso target: the command in the heading frame `frame_yaw`,
