@@ -5,10 +5,11 @@ R = Rx(roll) Ry(pitch) Rz(yaw) (the LBC paper's, DESIGN §4b). Every function ta
 leading batch shape: a (4,) quaternion gives a (3, 3) matrix, (N, 4) gives (N, 3, 3), so the
 50 Hz runtime (one robot) and the training env (N robots) run the same code.
 
-The matrix formulas are written out in numpy rather than through scipy's `Rotation`: one
-quaternion or matrix at a time, `Rotation` costs several times more per call, and its
-matrices differ from these in the last bits (tests/test_spatial.py checks both against scipy
-and `mju_quat2Mat`). scipy stays where a yaw is read from a quaternion (`quat_yaw`).
+The matrix formulas are written out in numpy rather than through scipy's `Rotation`: for one
+quaternion (the 50 Hz loops) `Rotation` costs about twice as much per call, and its matrices
+differ from these in the last bits, which would change the runtime's and the training env's
+numbers (tests/test_spatial.py checks these against scipy and `mju_quat2Mat`). scipy stays
+where a yaw is read from a quaternion (`quat_yaw`).
 """
 
 from __future__ import annotations
