@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from services.lbc.commands import (
+from common.commands import (
     FIELDS,
     HIGH,
     LOW,

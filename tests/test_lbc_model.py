@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from common import robot
+from common.commands import NEUTRAL, Command
 from services.lbc.backend import Proprio
 from services.lbc.bench import ArmMotion
-from services.lbc.commands import NEUTRAL, Command
 from services.lbc.kinematics import LBCModel, build_lbc_model
 from services.lbc.metrics import quat_to_mat, rot_z, step_errors
 from services.lbc.model_based import ModelBackendConfig, ModelBasedLBC

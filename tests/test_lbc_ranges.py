@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.lbc.commands import HIGH, LOW, NEUTRAL
+from common.commands import HIGH, LOW, NEUTRAL
 from services.lbc.ranges import (
     SWEEP_DIMS,
     SWEEP_LIMITS,

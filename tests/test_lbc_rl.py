@@ -1,4 +1,5 @@
-"""The rl backend's checkpoint contract: layout, loading, refusing a mismatching spec."""
+"""The rl backend and its checkpoint contract (training/lbc/student.py, infer.py): layout,
+loading, refusing a mismatching spec, the ONNX runtime and its checks."""
 
 from __future__ import annotations
 
@@ -11,23 +12,25 @@ import numpy as np
 import pytest
 
 from common import robot
+from common.commands import NEUTRAL
 from services.lbc.backend import Proprio
-from services.lbc.commands import NEUTRAL
-from services.lbc.rl import (
+from services.lbc.rl import ObsBuilder, RLBackend
+from training.lbc.infer import (
     DIGEST_KEY,
     MODEL_KEY,
+    ONNX_TOL,
+    export_onnx,
+    onnx_mismatch,
+    onnx_session,
+)
+from training.lbc.student import (
     OBS_BLOCKS,
     OBS_DIM,
-    ONNX_TOL,
     CheckpointError,
-    ObsBuilder,
-    RLBackend,
     expected_spec,
     load_student,
     make_policy,
     model_digest,
-    onnx_mismatch,
-    onnx_session,
     save_student,
     weights_digest,
 )
@@ -132,8 +135,6 @@ def test_runtime_bench_times_torch_and_matches_its_outputs() -> None:
 
 
 def _with_onnx(tmp_path: Path) -> tuple[Path, Any]:  # torch: a module-level importorskip
-    from training.lbc.train import export_onnx
-
     pol = make_policy([32, 32])
     d = save_student(tmp_path / "ck", pol, [32, 32])
     assert export_onnx(pol, d / "policy.onnx")
@@ -212,7 +213,7 @@ def _refused_then_torch(d: Path, why: str, warning: str, caplog: pytest.LogCaptu
     `warning` logged, under "auto", which runs the checkpoint in torch."""
     with pytest.raises(CheckpointError, match=rf"runtime 'onnx': {why}"):
         RLBackend(d, runtime="onnx")
-    with caplog.at_level("WARNING", logger="services.lbc.rl"):
+    with caplog.at_level("WARNING", logger="training.lbc.infer"):
         assert RLBackend(d).runtime == "torch"
     assert warning in caplog.text
 
@@ -252,16 +253,14 @@ def test_onnx_without_the_digest_is_held_to_the_numeric_check(tmp_path: Path) ->
 def test_the_shipped_student_runs_on_onnx_runtime_by_default() -> None:
     be = RLBackend("training/lbc/checkpoints/student")
     assert be.runtime == "onnx"
-    meta = _onnx_meta(Path(be.checkpoint))
-    assert meta[DIGEST_KEY] == weights_digest(be.policy.state_dict())  # exported with it
-    assert meta[MODEL_KEY] == model_digest(be.policy.state_dict(), be.config)  # and its config
+    meta, state = _onnx_meta(Path(be.checkpoint)), be.student.policy.state_dict()
+    assert meta[DIGEST_KEY] == weights_digest(state)  # exported with it
+    assert meta[MODEL_KEY] == model_digest(state, be.student.config)  # and its config
 
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A checkpoint with its policy.onnx, exported once for the tests that copy it."""
-    from training.lbc.train import export_onnx
-
     pol = make_policy([32, 32])
     d = save_student(tmp_path_factory.mktemp("exported") / "ck", pol, [32, 32])
     assert export_onnx(pol, d / "policy.onnx")
@@ -368,8 +367,6 @@ def test_onnx_with_only_the_weights_digest_keeps_the_weights_check(
 
 
 def test_export_takes_the_config_given_or_the_one_beside_it(tmp_path: Path) -> None:
-    from training.lbc.train import export_onnx
-
     pol = make_policy([16])
     d = save_student(tmp_path / "ck", pol, [16])
     config = json.loads((d / "config.json").read_text())
@@ -395,8 +392,6 @@ def test_auto_runtime_falls_back_to_torch_without_onnxruntime(
 def test_a_failed_export_keeps_the_old_onnx_and_leaves_no_temporary(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from training.lbc import train
-
     d, _ = _with_onnx(tmp_path)
     before = (d / "policy.onnx").read_bytes()
 
@@ -404,7 +399,7 @@ def test_a_failed_export_keeps_the_old_onnx_and_leaves_no_temporary(
         Path(f).write_bytes(b"half a graph")
         raise RuntimeError("exporter crashed")
 
-    monkeypatch.setattr(train.torch.onnx, "export", broken)
-    assert not train.export_onnx(make_policy([32, 32]), d / "policy.onnx")
+    monkeypatch.setattr(torch.onnx, "export", broken)
+    assert not export_onnx(make_policy([32, 32]), d / "policy.onnx")
     assert (d / "policy.onnx").read_bytes() == before
     assert not (d / "policy.onnx.tmp").exists()

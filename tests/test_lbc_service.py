@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from common import robot
+from common.commands import Command
 from common.config import ConfigError
 from common.membus import MemBus
 from common.messages import (
@@ -22,7 +23,6 @@ from common.messages import (
 )
 from common.service import Tick
 from services.lbc.backend import Proprio
-from services.lbc.commands import Command
 from services.lbc.metrics import torso_height
 from services.lbc.service import LBCConfig, LBCService
 from services.sim.model import ModelConfig

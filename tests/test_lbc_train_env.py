@@ -1,4 +1,4 @@
-"""The LBC training env: observation contract (services/lbc/rl.py, DESIGN §4b), the fallen
+"""The LBC training env: observation contract (training/lbc/student.py, DESIGN §4b), the fallen
 rule, randomization, commands and arm motion (training/lbc/env.py and friends)."""
 
 from __future__ import annotations
@@ -11,14 +11,15 @@ import pytest
 
 from common import messages as m
 from common import robot
-from services.lbc import rl
+from common.commands import HIGH, LOW, Command
 from services.lbc.backend import Proprio
-from services.lbc.commands import HIGH, LOW, Command
+from services.lbc.rl import ObsBuilder
 from training.lbc import spatial
 from training.lbc.arm_motion import ArmConfig, ArmMotion, load_arm_clips
 from training.lbc.commands import CommandCurriculum, CurriculumConfig
 from training.lbc.env import EnvConfig, LBCEnv, build_training_model
 from training.lbc.randomization import RandomizationConfig
+from training.lbc.student import OBS_DIM, expected_spec
 
 NO_RAND = RandomizationConfig(enabled=False)
 
@@ -43,10 +44,10 @@ def test_observation_groups_follow_the_contracts(model) -> None:  # type: ignore
         "policy": (3, 60),
         "critic": (3, 60),
         "privileged": (3, 11),
-        "student": (3, rl.OBS_DIM),
+        "student": (3, OBS_DIM),
     }
     assert all(v.dtype == np.float32 for v in obs.values())
-    spec = rl.expected_spec()
+    spec = expected_spec()
     assert spec["obs_dim"] == 160 and spec["action_dim"] == 15
     p = obs["policy"]
     np.testing.assert_allclose(p[:, 6:13], env.cmd, atol=1e-6)  # command block, Command order
@@ -62,7 +63,7 @@ def test_observation_groups_follow_the_contracts(model) -> None:  # type: ignore
 def test_student_obs_equals_the_deployed_obs_builder(model) -> None:  # type: ignore[no-untyped-def]
     env = LBCEnv(EnvConfig(num_envs=2, randomization=NO_RAND), model)
     obs = env.reset()
-    ob = rl.ObsBuilder()
+    ob = ObsBuilder()
     ob.reset(proprio(env, 0))
     rng = np.random.default_rng(1)
     for _ in range(6):

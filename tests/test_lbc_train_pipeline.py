@@ -12,13 +12,22 @@ import numpy as np
 import pytest
 import torch
 
-from services.lbc import rl
+from common.commands import NEUTRAL
 from services.lbc.backend import Proprio
-from services.lbc.commands import NEUTRAL
+from services.lbc.rl import RLBackend
 from training.lbc import cli
 from training.lbc.dagger import DaggerConfig
 from training.lbc.env import EnvConfig
+from training.lbc.infer import DIGEST_KEY, MODEL_KEY
 from training.lbc.ppo import PPOConfig
+from training.lbc.student import (
+    OBS_DIM,
+    check_spec,
+    load_student,
+    load_student_with_config,
+    model_digest,
+    weights_digest,
+)
 from training.lbc.train import RunConfig, train_student, train_teacher
 
 pytest.importorskip("rsl_rl")
@@ -80,13 +89,13 @@ def test_dagger_student_loads_in_the_rl_backend(teacher_dir: Path, tmp_path: Pat
     meta = train_student(RunConfig(out=str(out), iterations=2, teacher=str(teacher_dir),
                                    env=ENV, dagger=SMALL_DAGGER))  # fmt: skip
     assert meta["iteration"] == 2 and math.isfinite(meta["last"]["loss"])
-    policy, spec = rl.load_student(out)
-    assert rl.check_spec(spec) == []
+    policy, spec = load_student(out)
+    assert check_spec(spec) == []
     assert float(policy.get_buffer("obs_std").min()) > 0
     assert bool(torch.any(policy.get_buffer("obs_mean") != 0))
     record = json.loads((out / "record.json").read_text())
     assert record["teacher_iteration"] == 3 and record["samples"] == 2 * 3 * 8
-    backend = rl.RLBackend(out)
+    backend = RLBackend(out)
     p = Proprio(q=np.zeros(29), dq=np.zeros(29), base_pos=np.array([0, 0, 0.7]),
                 base_quat=np.array([1.0, 0, 0, 0]), base_lin_vel=np.zeros(3),
                 base_ang_vel=np.zeros(3), gravity=np.array([0, 0, -1.0]),
@@ -103,10 +112,10 @@ def test_dagger_student_loads_in_the_rl_backend(teacher_dir: Path, tmp_path: Pat
         onnx.checker.check_model(str(out / "policy.onnx"))
         # the resumed run's export carries the digests of its own weights and config.json
         props = {p.key: p.value for p in onnx.load(str(out / "policy.onnx")).metadata_props}
-        policy, config = rl.load_student_with_config(out)
-        assert props[rl.DIGEST_KEY] == rl.weights_digest(policy.state_dict())
-        assert props[rl.MODEL_KEY] == rl.model_digest(policy.state_dict(), config)
-        assert rl.RLBackend(out, runtime="onnx").runtime == "onnx"
+        policy, config = load_student_with_config(out)
+        assert props[DIGEST_KEY] == weights_digest(policy.state_dict())
+        assert props[MODEL_KEY] == model_digest(policy.state_dict(), config)
+        assert RLBackend(out, runtime="onnx").runtime == "onnx"
 
 
 def test_cli_overrides_and_errors(tmp_path: Path) -> None:
@@ -130,11 +139,11 @@ def test_shipped_student_checkpoint_loads() -> None:
     shipped = Path(__file__).resolve().parents[1] / "training/lbc/checkpoints/student"
     if not (shipped / "config.json").exists():
         pytest.skip("no shipped student checkpoint")
-    policy, spec = rl.load_student(shipped)
-    assert rl.check_spec(spec) == []
+    policy, spec = load_student(shipped)
+    assert check_spec(spec) == []
     record = json.loads((shipped / "record.json").read_text())
     assert record["stage"] == "student" and record["samples"] > 0
-    x = torch.randn(3, rl.OBS_DIM)
+    x = torch.randn(3, OBS_DIM)
     out = policy(x).detach()
     assert out.shape == (3, 15) and bool(torch.all(torch.isfinite(out)))
     if (shipped / "policy.onnx").exists():

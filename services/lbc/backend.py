@@ -7,8 +7,7 @@ from typing import Any, NamedTuple, Protocol
 import numpy as np
 
 from common import robot
-
-from .commands import Command
+from common.commands import Command
 
 
 class Proprio(NamedTuple):

@@ -23,10 +23,10 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from common import robot
+from common.commands import HIGH, LOW, Command, sample_command
 from common.config import ConfigError, parse_overrides
 
 from .backend import Backend, Proprio
-from .commands import HIGH, LOW, Command, sample_command
 from .metrics import METRICS, Accumulator, StepErrors, step_errors
 
 STEPS_PER_TICK = 4  # 200 Hz physics / 50 Hz control

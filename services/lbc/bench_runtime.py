@@ -34,7 +34,7 @@ def torch_calls(checkpoint: str) -> dict[str, Call]:
     """The student run as in rl.py (`inference_mode`) and under `no_grad`, on one thread."""
     import torch
 
-    from .rl import load_student
+    from training.lbc.student import load_student
 
     torch.set_num_threads(1)
     policy, _ = load_student(checkpoint)
@@ -53,7 +53,7 @@ def torch_calls(checkpoint: str) -> dict[str, Call]:
 def onnx_call(checkpoint: str) -> Call | None:
     """An onnxruntime session on `policy.onnx`, one thread (as `rl.RLBackend` runs it);
     None without the file."""
-    from .rl import onnx_session
+    from training.lbc.infer import onnx_session
 
     sess = onnx_session(checkpoint, threads=1)
     if sess is None:

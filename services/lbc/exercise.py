@@ -24,12 +24,12 @@ from typing import Literal
 import numpy as np
 
 from common import robot
+from common.commands import HIGH, LOW, sample_command
 from common.config import ConfigError
 from common.messages import CMD_BODY, TARGET_UPPER, BodyCommand, EpisodeEvent, UpperTarget
 from common.service import Service, ServiceConfig, Tick
 
 from .bench import ArmMotion
-from .commands import HIGH, LOW, sample_command
 
 
 @dataclass(frozen=True)

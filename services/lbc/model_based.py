@@ -41,9 +41,9 @@ import mujoco
 import numpy as np
 
 from common import robot
+from common.commands import Command
 
 from .backend import Proprio
-from .commands import Command
 from .kinematics import LBCModel, build_lbc_model, foot_pose, set_state
 from .metrics import heading, mat_from_xyz, quat_to_mat, rot_z, torso_rpy
 from .model_config import ModelBackendConfig

@@ -26,10 +26,10 @@ from typing import Any, Final, NamedTuple
 import numpy as np
 
 from common import robot
+from common.commands import NEUTRAL
 
 from .backend import Proprio
 from .bench import STEPS_PER_TICK, ArmMotion, free_base_sim, lbc_model, make_backend, sim_errors
-from .commands import NEUTRAL
 from .metrics import METRICS, torso_rpy
 
 #: Swept dimension -> (Command field, its error in StepErrors).

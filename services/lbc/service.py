@@ -19,12 +19,12 @@ from typing import Literal
 import numpy as np
 
 from common import robot
+from common.commands import NEUTRAL, Command, CommandCounters, clamp_command, from_body_command
 from common.config import ConfigError
 from common.messages import BASE, CMD_BODY, JOINTS, TARGET_LOWER, EpisodeEvent, LowerTarget
 from common.service import Service, ServiceConfig, Tick
 
 from .backend import Backend, Proprio
-from .commands import NEUTRAL, Command, CommandCounters, clamp_command, from_body_command
 from .metrics import torso_height
 from .model_config import ModelBackendConfig
 

@@ -1,4 +1,4 @@
-"""Training commands: uniform over the paper's ranges (services/lbc/commands.py: LOW, HIGH),
+"""Training commands: uniform over the paper's ranges (common/commands.py: LOW, HIGH),
 with the height curriculum and a share of standing commands.
 
 The height's lower bound starts at `CurriculumConfig.height_start` (0.5 m) and steps down to
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.lbc.commands import HIGH, LOW
+from common.commands import HIGH, LOW
 
 LOW_A = np.array(LOW)
 HIGH_A = np.array(HIGH)

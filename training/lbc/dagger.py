@@ -6,7 +6,7 @@ executed action is the teacher's with probability beta_i = beta_decay ** i (i = 
 so iteration 0 is teacher-driven and later ones are the student's own) and the student's
 otherwise; every visited state is labelled with the teacher's deterministic action and
 aggregated into a bounded buffer; then `epochs` passes of minibatch regression
-||a_S - a_T||^2 on the buffer. The student is services/lbc/rl.py's `make_policy` MLP; its
+||a_S - a_T||^2 on the buffer. The student is student.py's `make_policy` MLP; its
 `obs_mean`/`obs_std` buffers are set from the first iteration's data and kept.
 """
 
@@ -18,10 +18,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from services.lbc import rl
-
 from .env import LBCEnv
 from .ppo import to_tensordict
+from .student import ACTION_DIM, OBS_DIM, make_policy
 
 
 @dataclass(frozen=True)
@@ -44,8 +43,8 @@ class Buffer:
 
     def __init__(self, size: int) -> None:
         self.size = size
-        self.obs = np.zeros((0, rl.OBS_DIM), np.float32)
-        self.act = np.zeros((0, rl.ACTION_DIM), np.float32)
+        self.obs = np.zeros((0, OBS_DIM), np.float32)
+        self.act = np.zeros((0, ACTION_DIM), np.float32)
 
     def add(self, obs: np.ndarray, act: np.ndarray) -> None:
         self.obs = np.concatenate([self.obs, obs])[-self.size :]
@@ -61,7 +60,7 @@ class Dagger:
     def __init__(self, env: LBCEnv, teacher: torch.nn.Module, cfg: DaggerConfig,
                  student: torch.nn.Module | None = None) -> None:  # fmt: skip
         self.env, self.teacher, self.cfg = env, teacher.eval(), cfg
-        self.student = student if student is not None else rl.make_policy(list(cfg.hidden))
+        self.student = student if student is not None else make_policy(list(cfg.hidden))
         self.opt = torch.optim.Adam(self.student.parameters(), lr=cfg.learning_rate)
         self.buffer = Buffer(cfg.buffer_size)
         self.it = 0

@@ -7,7 +7,7 @@ Teacher run folder (`train_teacher`):
                           rate, curriculum level, the env and PPO configs
     log.jsonl             one JSON object per iteration
 
-Student run folder (`train_student`): a services/lbc/rl.py checkpoint (model.safetensors +
+Student run folder (`train_student`): a student.py checkpoint (model.safetensors +
 config.json via `save_student`, loadable by the `rl` backend) plus dagger_optimizer.pt,
 dagger.json, log.jsonl, record.json (the training record) and policy.onnx when onnx is
 installed. Both stages resume from their folder (`resume=`) and stop after `iterations`
@@ -21,7 +21,6 @@ import logging
 import os
 import time
 from collections import deque
-from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -29,10 +28,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from services.lbc import rl
-
 from .dagger import Dagger, DaggerConfig
 from .env import EnvConfig, LBCEnv
+from .infer import export_onnx
+from .student import load_student, save_student
 
 log = logging.getLogger(__name__)
 TEACHER_FORMAT = "htd-lbc-teacher/1"
@@ -253,52 +252,13 @@ def load_teacher_actor(d: str | Path, obs: dict[str, np.ndarray]) -> torch.nn.Mo
 
 def save_student_run(d: Path, dag: Dagger, meta: dict[str, Any], onnx: bool = False) -> None:
     hidden = list(dag.cfg.hidden)
-    rl.save_student(d, dag.student, hidden, "elu", extra={"training": meta})
+    save_student(d, dag.student, hidden, "elu", extra={"training": meta})
     torch.save(dag.opt.state_dict(), d / "dagger_optimizer.pt.tmp")
     os.replace(d / "dagger_optimizer.pt.tmp", d / "dagger_optimizer.pt")
     _write_json(d / "dagger.json", meta)
     _write_json(d / "record.json", meta)
     if onnx:
         export_onnx(dag.student, d / "policy.onnx")
-
-
-def export_onnx(
-    policy: torch.nn.Module, path: Path, config: Mapping[str, Any] | None = None
-) -> bool:
-    """policy.onnx (input "obs" (B, 160), output "action" (B, 15)), carrying in its metadata
-    `rl.weights_digest` of the exported weights under `rl.DIGEST_KEY` and `rl.model_digest`
-    of the weights and the checkpoint's config under `rl.MODEL_KEY` (the rl backend refuses
-    it beside other weights or another config). config: the checkpoint's config.json as
-    parsed; default: the config.json in `path`'s folder, read here. False without onnx or
-    when the export fails (the old file, if any, is kept)."""
-    try:
-        import onnx
-    except ImportError:
-        return False
-    try:
-        for name in ("onnx_ir", "onnxscript"):  # their INFO lines flood the training log
-            logging.getLogger(name).setLevel(logging.WARNING)
-        if config is None:
-            config = json.loads((path.parent / rl.CONFIG_FILE).read_text())
-        state = policy.state_dict()
-        digests = {rl.DIGEST_KEY: rl.weights_digest(state),
-                   rl.MODEL_KEY: rl.model_digest(state, config)}  # fmt: skip
-        tmp = path.with_name(path.name + ".tmp")
-        batch = torch.export.Dim("batch")
-        torch.onnx.export(policy.eval(), (torch.zeros(2, rl.OBS_DIM),), str(tmp),
-                          input_names=["obs"], output_names=["action"], verbose=False,
-                          dynamic_shapes={"obs": {0: batch}}, dynamo=True,
-                          external_data=False)  # fmt: skip
-        model = onnx.load(str(tmp))
-        props = {p.key: p.value for p in model.metadata_props} | digests
-        onnx.helper.set_model_props(model, props)
-        onnx.save(model, str(tmp))
-        os.replace(tmp, path)
-    except Exception as e:  # noqa: BLE001 (export is optional; the safetensors is the product)
-        log.warning("ONNX export failed: %s", e)
-        path.with_name(path.name + ".tmp").unlink(missing_ok=True)
-        return False
-    return True
 
 
 def train_student(cfg: RunConfig) -> dict[str, Any]:
@@ -314,7 +274,7 @@ def train_student(cfg: RunConfig) -> dict[str, Any]:
     student = None
     if cfg.resume:
         prior = json.loads((Path(cfg.resume) / "dagger.json").read_text())
-        student, _ = rl.load_student(cfg.resume)
+        student, _ = load_student(cfg.resume)
         student.train()
     env = LBCEnv(replace(cfg.env, seed=cfg.env.seed + 1000 + int(prior["iteration"])))
     env.curriculum.load_state(tmeta["curriculum"])
