@@ -5,6 +5,9 @@ show their liveliness token; a service that exits on its own is restarted with
 exponential backoff; Ctrl-C / SIGTERM stops everything in reverse order (SIGTERM, then
 SIGKILL after `stop_timeout_s`). Children get PR_SET_PDEATHSIG, so even a SIGKILL of the
 supervisor leaves no orphans.
+
+Which class a service kind names is not known here (common imports no service): whoever
+loads a profile passes `resolve`, kind -> Service class (`services.registry.service_class`).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -24,8 +28,12 @@ from typing import Any, Literal
 
 from .bus import BusConfig, ZenohBus
 from .config import ConfigError, from_dict, load_toml, merge, parse_overrides
+from .service import Service
 
 log = logging.getLogger("htd.supervisor")
+
+#: a service kind's name -> its Service class (raises ConfigError for an unknown kind)
+Resolve = Callable[[str], type[Service[Any]]]
 
 
 @dataclass(frozen=True)
@@ -97,7 +105,11 @@ class Profile:
 PROFILE_KEYS: frozenset[str] = frozenset(f.name for f in dataclasses.fields(Profile))
 
 
-def load_profile(name_or_path: str, overrides: list[str] | None = None) -> Profile:
+def load_profile(
+    name_or_path: str, overrides: list[str] | None = None, *, resolve: Resolve
+) -> Profile:
+    """The profile (a name in htd/profiles or a path) with `--set` overrides applied, every
+    service's config checked (`check_service_configs`)."""
     path = Path(name_or_path)
     if not path.suffix:
         path = Path(str(resources.files("htd") / "profiles" / f"{name_or_path}.toml"))
@@ -107,7 +119,7 @@ def load_profile(name_or_path: str, overrides: list[str] | None = None) -> Profi
     data = _override(load_toml(path), parse_overrides(overrides or []))
     data.setdefault("name", path.stem)
     profile = from_dict(Profile, data)
-    check_service_configs(profile)
+    check_service_configs(profile, resolve)
     return profile
 
 
@@ -135,12 +147,11 @@ def _override(data: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return merge({**data, "service": services}, top)
 
 
-def check_service_configs(profile: Profile) -> None:
-    """Build every service's config now, so a mistake stops `htd up` before any start."""
-    from htd.registry import service_class
-
+def check_service_configs(profile: Profile, resolve: Resolve) -> None:
+    """Build every service's config now, so a mistake stops `htd up` before any start;
+    `resolve`: kind -> Service class."""
     for spec in profile.service:
-        cls = service_class(spec.kind)
+        cls = resolve(spec.kind)
         from_dict(cls.config_type, profile.resolved(spec), prefix=f"service.{spec.name}.config.")
 
 

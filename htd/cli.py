@@ -38,14 +38,14 @@ def _add_bus_args(p: argparse.ArgumentParser) -> None:
 def cmd_run(args: argparse.Namespace) -> int:
     from common.bus import ZenohBus
     from common.config import from_dict, load_toml, merge, parse_overrides
-    from htd.registry import service_class
+    from services.registry import service_class
 
     data: dict[str, Any] = {}
     kind = args.kind
     if args.profile:
         from common.supervisor import load_profile
 
-        profile = load_profile(args.profile)
+        profile = load_profile(args.profile, resolve=service_class)
         name = args.name or args.kind
         specs = {s.name: s for s in profile.service}
         if name not in specs:
@@ -71,8 +71,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_up(args: argparse.Namespace) -> int:
     from common.supervisor import Supervisor, load_profile
+    from services.registry import service_class
 
-    profile = load_profile(args.profile, overrides=args.set or [])
+    profile = load_profile(args.profile, overrides=args.set or [], resolve=service_class)
     return Supervisor(profile).up(duration=args.duration)
 
 

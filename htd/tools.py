@@ -28,7 +28,7 @@ def _stopper() -> list[bool]:
 
 
 def list_all(bus_cfg: BusConfig | None) -> int:
-    from htd.registry import SERVICES
+    from services.registry import SERVICES
 
     print("topics (htd/<robot>/...):")
     for t in TOPICS:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import yaml
 
 from common.supervisor import load_profile
+from services.registry import service_class
 from tests.conftest import ROOT, hadolint
 
 DOCKERFILE = ROOT / "docker" / "runtime.Dockerfile"
@@ -31,7 +32,7 @@ def test_compose_runs_each_profile_service_on_the_router() -> None:
     assert services["router"]["image"].startswith("eclipse/zenoh")
     assert "7447:7447/tcp" in services["router"]["ports"]
     for compose_profile, profile in (("eval", "eval"), ("teleop", "collect")):
-        expected = {s.name for s in load_profile(profile).service}
+        expected = {s.name for s in load_profile(profile, resolve=service_class).service}
         active = {
             n
             for n, s in services.items()

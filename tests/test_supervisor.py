@@ -13,6 +13,7 @@ import pytest
 
 from common.config import ConfigError
 from common.supervisor import load_profile
+from services.registry import service_class
 from tests.conftest import ROOT, htd_cmd, wait_for
 
 PROFILE = """
@@ -54,7 +55,8 @@ def _children(pid: int) -> list[int]:
 def test_order_restart_and_clean_stop(tmp_path, rendezvous, procs) -> None:
     path = tmp_path / "two.toml"
     path.write_text(PROFILE.format(rdv=rendezvous))
-    assert [s.name for s in load_profile(str(path)).order()] == ["producer", "consumer"]
+    profile = load_profile(str(path), resolve=service_class)
+    assert [s.name for s in profile.order()] == ["producer", "consumer"]
     sup = subprocess.Popen(htd_cmd("up", str(path)), cwd=ROOT, stderr=subprocess.PIPE, text=True)
     procs.append(sup)
     rows = wait_for(
@@ -95,26 +97,27 @@ def test_profile_mistakes_are_config_errors(tmp_path) -> None:
     path = tmp_path / "bad.toml"
     path.write_text('[[service]]\nname = "a"\nkind = "talker"\nafter = ["b"]\n')
     with pytest.raises(ConfigError, match="after: 'b' is not a service"):
-        load_profile(str(path))
+        load_profile(str(path), resolve=service_class)
     path.write_text('[[service]]\nname = "a"\nkind = "talker"\n[service.config]\nratehz = 1\n')
     with pytest.raises(ConfigError, match=r"unknown key service\.a\.config\.ratehz"):
-        load_profile(str(path))
+        load_profile(str(path), resolve=service_class)
     # a service named like a profile key: `--set bus.X=...` could not say which it meant
     path.write_text('[[service]]\nname = "bus"\nkind = "talker"\n')
     with pytest.raises(ConfigError, match=r"names \['bus'\] are profile keys; rename"):
-        load_profile(str(path))
+        load_profile(str(path), resolve=service_class)
 
 
 def test_set_overrides_reach_a_service_config_or_the_profile() -> None:
     """`htd up PROFILE --set SERVICE.KEY=VALUE` goes into that service's config, merged into
     its nested tables; other keys set the profile itself; a name that is neither is named."""
     p = load_profile("lbc-lockstep", ["lbc.model.yaw_rate=1.5", "lbc.backend=model",
-                                      'bus.rendezvous="tcp/127.0.0.1:7999"'])  # fmt: skip
+                                      'bus.rendezvous="tcp/127.0.0.1:7999"'],
+                     resolve=service_class)  # fmt: skip
     lbc = next(s for s in p.service if s.name == "lbc")
     assert lbc.config == {"cmd_sync_hz": 50.0, "backend": "model", "model": {"yaw_rate": 1.5}}
     assert p.bus.rendezvous == "tcp/127.0.0.1:7999"
     with pytest.raises(ConfigError, match="unknown key service.lbc.config.model.yaw_rat"):
-        load_profile("lbc-lockstep", ["lbc.model.yaw_rat=1.5"])
+        load_profile("lbc-lockstep", ["lbc.model.yaw_rat=1.5"], resolve=service_class)
     with pytest.raises(ConfigError, match=r"--set foo...: neither a profile key .* nor a "
                        r"service of this profile \(exercise, lbc, sim\)"):  # fmt: skip
-        load_profile("lbc-lockstep", ["foo.x=1"])
+        load_profile("lbc-lockstep", ["foo.x=1"], resolve=service_class)

@@ -1,4 +1,7 @@
-"""Service kinds by name, imported lazily so that `htd echo` never imports mujoco or torch."""
+"""Service kinds by name, imported lazily so that `htd echo` never imports mujoco or torch.
+
+`service_class` is what the supervisor (common/supervisor.py) is given to resolve a profile's
+`kind`s, and what `htd run KIND` starts."""
 
 from __future__ import annotations
 
