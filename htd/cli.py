@@ -178,7 +178,7 @@ def cmd_policy(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from htd.collect import check_task
-    from services.policy.eval import eval_main
+    from htd.eval import eval_main
 
     check_task(args.task)
     return int(

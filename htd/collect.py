@@ -11,6 +11,9 @@ The sim is not restarted if it exits (`without_restart`; eval's profile too): a 
 process would start its seeds and episode count over and record episodes twice. Instead
 the run stops with an error naming the episodes recorded and the command that collects
 the rest.
+
+`run_episodes` runs a profile and hands its episode events to the caller: collect here and
+eval (htd/eval.py) both run their episodes through it.
 """
 
 from __future__ import annotations
@@ -23,16 +26,19 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from common.bus import ZenohBus
 from common.config import ConfigError, merge, parse_overrides
 from common.messages import EPISODE, EpisodeEvent
 from common.supervisor import Profile, Supervisor, check_service_configs, load_profile
 from common.wire import text
+from services.registry import service_class
 
 
-def _with_overrides(profile: Profile, over: dict[str, dict[str, Any]]) -> Profile:
+def with_overrides(profile: Profile, over: dict[str, dict[str, Any]]) -> Profile:
+    """`profile` with `over` (service name -> config keys) merged into its services'
+    configs; a name that is not one of its services is a ConfigError."""
     specs = {s.name: s for s in profile.service}
     for name in over:
         if name not in specs:
@@ -84,7 +90,7 @@ def build_profile(
 ) -> Profile:
     """The collect profile with the run's task, seed, output folder and episode count
     (`episodes` = 0: the sim never holds)."""
-    base = load_profile(profile)
+    base = load_profile(profile, resolve=service_class)
     names = {s.name for s in base.service}
     defaults: dict[str, dict[str, Any]] = {
         "sim": {"task": task, "seed": seed, "episodes": episodes},
@@ -98,14 +104,66 @@ def build_profile(
         if not isinstance(cfg, dict):
             raise ConfigError(f"--set {name}: expected SERVICE.KEY=VALUE")
         over.setdefault(name, {}).update(cfg)
-    p = without_restart(_with_overrides(base, over))
-    check_service_configs(p)
+    p = without_restart(with_overrides(base, over))
+    check_service_configs(p, service_class)
     return p
 
 
 #: stop reasons that end no counted episode (collect's and eval's): someone's `sim/reset`
 #: request and the stop of the run; the sim's `episodes` limit does not count them either
 NOT_COUNTED = ("request", "shutdown")
+
+
+class RunEnd(NamedTuple):
+    """Why `run_episodes` returned early; every field empty when `done()` held or `stop`
+    was set. timed_out: after `timeout_s`; down: the supervisor's thread ended (a service's
+    dependencies never came up); sim_code: the sim exited, with this code; reason: what
+    `check` or `see` said."""
+
+    timed_out: bool = False
+    down: bool = False
+    sim_code: int | None = None
+    reason: str = ""
+
+
+def run_episodes(
+    prof: Profile,
+    events: Any,
+    see: Callable[[EpisodeEvent], str],
+    done: Callable[[], bool],
+    stop: threading.Event,
+    timeout_s: float | None = None,
+    check: Callable[[], str] | None = None,
+) -> RunEnd:
+    """Run `prof` under the supervisor in a thread of this process and give `see` each
+    episode event from `events` (a fifo subscriber of EPISODE, opened before the call), until
+    `done()`, `stop` is set, `timeout_s` [s] has passed, the profile or the sim ends, or
+    `check()` (polled every 0.2 s) or `see` returns a reason (non-empty) to stop. Stops the
+    profile before it returns."""
+    sup = Supervisor(prof)
+    thread = threading.Thread(target=sup.up, kwargs={"install_signals": False}, daemon=True)
+    thread.start()
+    t0 = time.monotonic()
+    end = RunEnd()
+    while not done() and not stop.is_set():
+        if not thread.is_alive():
+            end = RunEnd(down=True)
+            break
+        if timeout_s is not None and time.monotonic() - t0 > timeout_s:
+            end = RunEnd(timed_out=True)
+            break
+        if check is not None and (why := check()):
+            end = RunEnd(reason=why)
+            break
+        if (code := exit_code(sup)) is not None:
+            end = RunEnd(sim_code=code)
+            break
+        if (ev := events.recv(timeout=0.2)) is not None and (why := see(ev)):
+            end = RunEnd(reason=why)
+            break
+    sup.stop()
+    thread.join(timeout=60)
+    return end
 
 
 def collected(ev: EpisodeEvent) -> bool:
@@ -212,36 +270,26 @@ def collect_main(
     check_task(task)
     prof = build_profile(profile, task, seed, out, replay, overrides or [], episodes)
     Path(out).mkdir(parents=True, exist_ok=True)
-    sup = Supervisor(prof)
     results: list[dict[str, Any]] = []
     started: dict[int, int] = {}  # episode -> seed, from the start events
     requested: dict[int, int] = {}  # episode -> seed, ended by a sim/reset request
 
-    def see(ev: EpisodeEvent) -> None:
+    def see(ev: EpisodeEvent) -> str:
         if tally(ev, started, results, requested):
             _progress(results, episodes)
+        return ""
 
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     with ZenohBus(prof.bus) as bus:
         events = bus.subscriber(EPISODE, mode="fifo")
-        thread = threading.Thread(target=sup.up, kwargs={"install_signals": False}, daemon=True)
-        thread.start()
-        t0 = time.monotonic()
         print(f"collecting {episodes} {task} episodes into {out}", file=sys.stderr)
-        code: int | None = None
-        while len(results) < episodes and not stop.is_set() and thread.is_alive():
-            if timeout_s is not None and time.monotonic() - t0 > timeout_s:
-                print("collect: timed out", file=sys.stderr)
-                break
-            if (code := exit_code(sup)) is not None:
-                break
-            if (ev := events.recv(timeout=0.2)) is not None:
-                see(ev)
-        sup.stop()
-        thread.join(timeout=60)
+        end = run_episodes(prof, events, see, lambda: len(results) >= episodes, stop, timeout_s)
+        if end.timed_out:
+            print("collect: timed out", file=sys.stderr)
         drain(events, see)  # the last events, or the report below misses or misnames one
+    code = end.sim_code
     cut = cut_short(started, results, requested)
     if code is not None:
         print(sim_exited(code, task, episodes, out, seed, cut, results), file=sys.stderr)

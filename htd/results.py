@@ -207,7 +207,7 @@ def evaluate(
     batch (P.seeds_A-B.json) left by a run killed before the merge is merged, not rerun.
     With --eval-jobs > 1, each running eval has a bus of its own (a rendezvous port from
     `slots`) and its stderr goes to OUT/logs/P.eval.log."""
-    from services.policy.eval import eval_seeds
+    from htd.eval import eval_seeds
 
     dest = out / "eval" / f"{preset}.json"
     dest.parent.mkdir(parents=True, exist_ok=True)
@@ -273,7 +273,7 @@ def _read_eval(path: Path, made: dict[str, Any], set_aside: bool = True) -> dict
 
 def merge_evals(have: dict[str, Any] | None, new: dict[str, Any]) -> dict[str, Any]:
     """One `htd eval` summary from two runs of the same checkpoint on disjoint seeds."""
-    from services.policy.eval import summarize
+    from htd.eval import summarize
 
     old = have["per_episode"] if have else []
     both = {e["seed"] for e in old} & {e["seed"] for e in new["per_episode"]}
@@ -322,7 +322,7 @@ def _ends(per_episode: list[dict[str, Any]]) -> str:
 
 
 def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]) -> str:
-    from services.policy.eval import eval_seeds, summarize
+    from htd.eval import eval_seeds, summarize
 
     data = data_summary(out / "recordings")
     rows = []

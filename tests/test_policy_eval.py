@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from common.config import ConfigError
-from services.policy.eval import (
+from htd.eval import (
     EVAL_SEED0,
     build_eval_profile,
     eval_main,

@@ -12,7 +12,7 @@ import pytest
 from common import messages as m
 from htd import results
 from htd.collect import build_profile
-from services.policy.eval import summarize
+from htd.eval import summarize
 from training.synthetic import EpisodeWriter
 
 

@@ -1,7 +1,8 @@
 """`htd eval`: run the eval profile in lockstep over N seeded episodes and score a checkpoint.
 
-The supervisor runs in a thread of this process (as in `htd collect`); this thread watches
-the sim's episode events and the policy's status. Seeds:
+The episodes run as `htd collect`'s do (`collect.run_episodes`: the supervisor in a thread
+of this process); this thread watches the sim's episode events and the policy's status.
+Seeds:
 
 - Evaluation seeds start at `EVAL_SEED0` = 1_000_000; collection uses small seeds (0, 1, ...
   by default), so the two never overlap. Seeds below EVAL_SEED0 are refused.
@@ -22,7 +23,6 @@ import math
 import signal
 import sys
 import threading
-import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -30,9 +30,10 @@ from typing import Any
 from common import messages as m
 from common.bus import BusConfig, ZenohBus
 from common.config import ConfigError, from_dict, merge, parse_overrides, to_dict
-from common.supervisor import Profile, ServiceSpec, Supervisor, check_service_configs, load_profile
+from common.supervisor import Profile, ServiceSpec, check_service_configs, load_profile
 from common.wire import text
-from htd.collect import NOT_COUNTED, _with_overrides, exit_code, without_restart
+from htd.collect import NOT_COUNTED, RunEnd, run_episodes, with_overrides, without_restart
+from services.registry import service_class
 
 EVAL_SEED0 = 1_000_000
 
@@ -59,7 +60,7 @@ def build_eval_profile(
     overrides: list[str] | None = None,
     record: str | None = None,
 ) -> Profile:
-    base = load_profile(profile)
+    base = load_profile(profile, resolve=service_class)
     if record:
         rec = ServiceSpec("recorder", "recorder", after=("sim",),
                           config={"out_dir": str(Path(record).resolve()), "profile": base.name,
@@ -83,8 +84,8 @@ def build_eval_profile(
             base = replace(base, bus=bus)
             continue
         over.setdefault(name, {}).update(cfg)
-    p = without_restart(_with_overrides(base, over))
-    check_service_configs(p)
+    p = without_restart(with_overrides(base, over))
+    check_service_configs(p, service_class)
     return p
 
 
@@ -104,66 +105,52 @@ def summarize(task: str, checkpoint: str, results: list[dict[str, Any]]) -> dict
     }
 
 
-class _Watch:
-    """Episode events and policy status, read by the evaluating thread."""
-
-    def __init__(self, bus: Any) -> None:
-        self.events = bus.subscriber(m.EPISODE, mode="fifo")
-        self.status = bus.subscriber(m.POLICY_STATUS, mode="latest")
-
-    def refused(self) -> str | None:
-        """The policy's reason when it runs nothing because its checkpoint was refused."""
-        s = self.status.try_recv()
-        if s is not None and text(s.state) == "refused":
-            return text(s.reason)
-        return None
+def refused(status: Any) -> str:
+    """The error when the policy runs nothing because its checkpoint was refused ("" if
+    not); `status`: a latest-mode subscriber of POLICY_STATUS."""
+    s = status.try_recv()
+    if s is not None and text(s.state) == "refused":
+        return f"policy refused the checkpoint: {text(s.reason)}"
+    return ""
 
 
-def run_episodes(
+def evaluate(
     prof: Profile, seeds: list[int], timeout_s: float | None, stop: threading.Event
 ) -> tuple[list[dict[str, Any]], str]:
     """Run the profile (whose sim runs `seeds` in turn) until every seed has finished;
     returns (results, error)."""
-    sup = Supervisor(prof)
     results: list[dict[str, Any]] = []
     started: dict[int, int] = {}  # episode -> sim_ns of its start event
-    error = ""
-    with ZenohBus(prof.bus) as bus:
-        w = _Watch(bus)
-        thread = threading.Thread(target=sup.up, kwargs={"install_signals": False}, daemon=True)
-        thread.start()
-        t0 = time.monotonic()
-        i = 0
-        while i < len(seeds) and not stop.is_set():
-            if not thread.is_alive():
-                error = "the profile stopped"
-                break
-            if timeout_s is not None and time.monotonic() - t0 > timeout_s:
-                error = f"timed out after {timeout_s} s"
-                break
-            if (reason := w.refused()) is not None:
-                error = f"policy refused the checkpoint: {reason}"
-                break
-            if (code := exit_code(sup)) is not None:
-                error = sim_exited(code, seeds, i)
-                break
-            ev = w.events.recv(timeout=0.2)
-            if ev is not None and (why := interrupted(ev)):
-                error = why
-                break
-            if ev is None or int(ev.seed) != seeds[i]:
-                continue
-            if int(ev.event) == 0:
-                started[int(ev.episode)] = ev.sim_ns
-                continue
-            if text(ev.reason) in NOT_COUNTED:
-                continue
+
+    def see(ev: m.EpisodeEvent) -> str:
+        if why := interrupted(ev):
+            return why
+        if int(ev.seed) != seeds[len(results)]:
+            return ""
+        if int(ev.event) == 0:
+            started[int(ev.episode)] = ev.sim_ns
+        elif text(ev.reason) not in NOT_COUNTED:
             results.append(_result(ev, started.get(int(ev.episode))))
             _progress(results[-1], len(results), len(seeds))
-            i += 1
-        sup.stop()
-        thread.join(timeout=60)
-    return results, error
+        return ""
+
+    with ZenohBus(prof.bus) as bus:
+        events = bus.subscriber(m.EPISODE, mode="fifo")
+        status = bus.subscriber(m.POLICY_STATUS, mode="latest")
+        end = run_episodes(prof, events, see, lambda: len(results) >= len(seeds), stop,
+                           timeout_s, check=lambda: refused(status))  # fmt: skip
+    return results, run_error(end, seeds, len(results), timeout_s)
+
+
+def run_error(end: RunEnd, seeds: list[int], done: int, timeout_s: float | None) -> str:
+    """The error of a run that ended as `end` after `done` of `seeds` ("" if none)."""
+    if end.down:
+        return "the profile stopped"
+    if end.timed_out:
+        return f"timed out after {timeout_s} s"
+    if end.sim_code is not None:
+        return sim_exited(end.sim_code, seeds, done)
+    return end.reason
 
 
 def interrupted(ev: m.EpisodeEvent) -> str:
@@ -242,7 +229,7 @@ def eval_main(
     for ckpt in ckpts:
         prof = build_eval_profile(task, ckpt, run_seeds, profile, overrides, record)
         print(f"evaluating {ckpt} on {task}, seeds {run_seeds}", file=sys.stderr)
-        results, error = run_episodes(prof, run_seeds, timeout_s, stop)
+        results, error = evaluate(prof, run_seeds, timeout_s, stop)
         s = summarize(task, ckpt, results)
         if error:
             s["error"] = error
