@@ -13,7 +13,7 @@ from training.models import (  # noqa: E402
     preset,
     save_checkpoint,
 )
-from training.models.bench import example_batch  # noqa: E402
+from training.models.htd import example_batch  # noqa: E402
 
 from .test_models_htd import TINY  # noqa: E402
 

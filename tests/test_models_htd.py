@@ -5,8 +5,8 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from training.models import HTD, PRESETS, preset  # noqa: E402
-from training.models.bench import example_batch, example_obs  # noqa: E402
 from training.models.ema import ema_update_  # noqa: E402
+from training.models.htd import example_batch, example_obs  # noqa: E402
 
 TINY = dict(
     image_hw=(32, 32),

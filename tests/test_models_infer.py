@@ -7,7 +7,7 @@ torch = pytest.importorskip("torch")
 from torch import nn  # noqa: E402
 
 from training.models import HTD, Actor, preset  # noqa: E402
-from training.models.bench import example_obs  # noqa: E402
+from training.models.htd import example_obs  # noqa: E402
 from training.models.infer import (  # noqa: E402
     Bf16Backbone,
     _ConstQueryCrossAttention,

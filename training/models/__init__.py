@@ -1,6 +1,5 @@
 """Policy models: HTD (humanoid transformer with touch dreaming), its ablations and ACT."""
 
-from .bench import bench_inference as bench_inference
 from .checkpoint import load_checkpoint as load_checkpoint
 from .checkpoint import save_checkpoint as save_checkpoint
 from .config import PRESETS as PRESETS

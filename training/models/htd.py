@@ -13,9 +13,11 @@ from torch import Tensor, nn
 
 from .config import (
     ACT_KEYS,
+    CAMERAS,
     FUTURE_FORCE,
     FUTURE_TACTILE,
     N_HANDS,
+    PAD_MASK,
     PRED_TACTILE_LATENT,
     PRED_TACTILE_TARGET,
     TAXELS,
@@ -182,3 +184,33 @@ def build_model(config: ModelConfig) -> HTD:
     if config.backbone_weights is not None:
         model.tokenizer.backbone.load_weights(config.backbone_weights)
     return model
+
+
+def example_obs(model: HTD, batch: int = 1) -> dict[str, torch.Tensor]:
+    """Random observations with the shapes `model` expects."""
+    cfg = model.config
+    dims = {"proprio_body": cfg.dim_body, "proprio_hand": cfg.dim_hand, "hand_force": cfg.dim_force}
+    obs: dict[str, torch.Tensor] = {}
+    for k in model.input_keys:
+        if k in CAMERAS:
+            obs[k] = torch.rand(batch, 3, *cfg.image_hw)
+        elif k == "tactile":
+            obs[k] = torch.rand(batch, N_HANDS, TAXELS)
+        else:
+            obs[k] = torch.randn(batch, dims[k])
+    return obs
+
+
+def example_batch(model: HTD, batch: int = 2, pad_last: int = 0) -> dict[str, torch.Tensor]:
+    """Random observations and targets for every head of `model`; the last `pad_last`
+    chunk steps of each sample are marked as padding."""
+    cfg, H = model.config, model.config.horizon
+    out = example_obs(model, batch)
+    for k, n in cfg.action_dims.items():
+        out[k] = torch.randn(batch, H, n)
+    out[FUTURE_FORCE] = torch.randn(batch, H, cfg.dim_force)
+    out[FUTURE_TACTILE] = torch.rand(batch, H, N_HANDS, TAXELS)
+    mask = torch.zeros(batch, H, dtype=torch.bool)
+    mask[:, H - pad_last :] = pad_last > 0
+    out[PAD_MASK] = mask
+    return out

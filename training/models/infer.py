@@ -45,8 +45,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .bench import example_obs
-from .htd import HTD
+from .htd import HTD, example_obs
 from .layers import CrossAttention, DecoderLayer, Readout
 from .tokenizers import ImageBackbone, SlotTokenizer
 
