@@ -11,12 +11,12 @@ import pytest
 from common import robot
 from common.commands import NEUTRAL, Command
 from services.lbc.backend import Proprio
-from services.lbc.bench import ArmMotion
 from services.lbc.kinematics import LBCModel, build_lbc_model
 from services.lbc.metrics import quat_to_mat, rot_z, step_errors
 from services.lbc.model_based import ModelBackendConfig, ModelBasedLBC
 from services.sim.model import ModelConfig
 from services.sim.physics import Physics, PhysicsConfig
+from training.lbc.arm_motion import ArmTrajectory
 
 
 class Run(NamedTuple):
@@ -39,7 +39,7 @@ def run(sim: Physics, lm: LBCModel, cmd: Command, seconds: float = 5.0, seed: in
     rng = np.random.default_rng(seed)
     sim.reset(seed)
     lbc = ModelBasedLBC(lm=lm)
-    arms = ArmMotion(rng, sim.index.body_ctrl_range[robot.UPPER], 0.25)
+    arms = ArmTrajectory(rng, sim.index.body_ctrl_range[robot.UPPER], 0.25)
     ticks = int(seconds * 50)
     errs = []
     for k in range(ticks):
@@ -239,7 +239,8 @@ def test_the_bench_takes_model_backend_settings(lm: LBCModel) -> None:
     """`python -m services.lbc.bench --model KEY=VALUE` sets the model backend's config (and
     the JSON says so); a wrong key is refused naming the valid ones."""
     from common.config import ConfigError
-    from services.lbc.bench import make_backend, run_bench
+    from services.lbc.bench import run_bench
+    from services.lbc.rig import make_backend
 
     backend = make_backend("model", "", lm, {"yaw_rate": 1.5, "lead_velocity": False})
     assert backend.cfg.yaw_rate == 1.5 and not backend.cfg.lead_velocity  # type: ignore[attr-defined]

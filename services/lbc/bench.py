@@ -25,11 +25,11 @@ import numpy as np
 from common import robot
 from common.commands import HIGH, LOW, Command, sample_command
 from common.config import ConfigError, parse_overrides
+from training.lbc.arm_motion import ArmTrajectory
 
-from .backend import Backend, Proprio
-from .metrics import METRICS, Accumulator, StepErrors, step_errors
-
-STEPS_PER_TICK = 4  # 200 Hz physics / 50 Hz control
+from .backend import Proprio
+from .metrics import METRICS, Accumulator
+from .rig import STEPS_PER_TICK, free_base_sim, lbc_model, make_backend, model_config, sim_errors
 
 
 class BenchArgs(NamedTuple):
@@ -44,76 +44,9 @@ class BenchArgs(NamedTuple):
     model: dict[str, Any] = {}  # ModelBackendConfig overrides (model backend only)
 
 
-class ArmMotion:
-    """Minimum-jerk moves between random arm postures, each `period_s` long."""
-
-    def __init__(self, rng: np.random.Generator, rng_limits: np.ndarray, fraction: float,
-                 period_s: float = 1.5) -> None:  # fmt: skip
-        self.rng, self.period = rng, period_s
-        default = np.array(robot.DEFAULT_POSE[robot.UPPER])
-        half = fraction * (rng_limits[:, 1] - rng_limits[:, 0]) / 2
-        self.lo = np.maximum(default - half, rng_limits[:, 0])
-        self.hi = np.minimum(default + half, rng_limits[:, 1])
-        self.a = default
-        self.b = self._draw()
-        self.t0 = 0.0
-
-    def _draw(self) -> np.ndarray:
-        return self.rng.uniform(self.lo, self.hi)
-
-    def __call__(self, t: float) -> np.ndarray:
-        while t - self.t0 >= self.period:
-            self.a, self.b, self.t0 = self.b, self._draw(), self.t0 + self.period
-        s = (t - self.t0) / self.period
-        return self.a + (self.b - self.a) * (10 * s**3 - 15 * s**4 + 6 * s**5)
-
-
-def make_backend(
-    name: str, checkpoint: str, lm: Any, model: dict[str, Any] | None = None
-) -> Backend:
-    """The backend under test; `model`: ModelBackendConfig overrides (`--model KEY=VALUE`)."""
-    if name == "rl":
-        from .rl import RLBackend
-
-        return RLBackend(checkpoint)
-    from .model_based import ModelBasedLBC
-
-    return ModelBasedLBC(model_config(model or {}), lm=lm)
-
-
-def model_config(over: dict[str, Any]) -> Any:
-    """ModelBackendConfig with `over` applied; a wrong key or value raises ConfigError."""
-    from common.config import from_dict
-
-    from .model_config import ModelBackendConfig
-
-    return from_dict(ModelBackendConfig, over, prefix="--model ")
-
-
 def _draw_command(rng: np.random.Generator, velocity: str) -> Command:
     c = sample_command(rng, LOW, HIGH)
     return c._replace(vx=0.0, vy=0.0, wz=0.0) if velocity == "zero" else c
-
-
-def free_base_sim() -> Any:
-    """A fresh free-base Physics (no tactile, no task), as every bench robot uses."""
-    from services.sim.model import ModelConfig
-    from services.sim.physics import Physics, PhysicsConfig
-
-    return Physics(PhysicsConfig(model=ModelConfig(fixed_base=False, tactile=False), task=None))
-
-
-def lbc_model(backend: str) -> Any:
-    """The model backend's kinematic model (shared by a worker's robots); None for rl."""
-    from .kinematics import build_lbc_model
-
-    return build_lbc_model() if backend == "model" else None
-
-
-def sim_errors(sim: Any, s: Any, cmd: Command) -> StepErrors:
-    """`step_errors` of the sim's state `s` (a SimState) against `cmd`."""
-    return step_errors(cmd.as_array(), s.base_quat, s.base_lin_vel, s.base_ang_vel,
-                       s.torso_quat, float(sim.data.xpos[sim.index.torso_body, 2]))  # fmt: skip
 
 
 def _run_envs(args: BenchArgs) -> dict[str, Any]:
@@ -125,7 +58,7 @@ def _run_envs(args: BenchArgs) -> dict[str, Any]:
         sim = free_base_sim()
         sim.reset(int(rng.integers(1 << 31)))
         lbc = make_backend(args.backend, args.checkpoint, lm, args.model)
-        arms = ArmMotion(rng, sim.index.body_ctrl_range[robot.UPPER], args.arm_fraction)
+        arms = ArmTrajectory(rng, sim.index.body_ctrl_range[robot.UPPER], args.arm_fraction)
         lbc.reset(Proprio.from_sim(sim.state()))
         cmd = _draw_command(rng, args.velocity)
         since = 0

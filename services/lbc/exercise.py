@@ -28,8 +28,7 @@ from common.commands import HIGH, LOW, sample_command
 from common.config import ConfigError
 from common.messages import CMD_BODY, TARGET_UPPER, BodyCommand, EpisodeEvent, UpperTarget
 from common.service import Service, ServiceConfig, Tick
-
-from .bench import ArmMotion
+from training.lbc.arm_motion import ArmTrajectory
 
 
 @dataclass(frozen=True)
@@ -62,7 +61,7 @@ class ExerciseService(Service[ExerciseConfig]):
         ids = [m.joint(n).id for n in robot.BODY_JOINTS]
         limits = m.jnt_range[ids][robot.UPPER]
         self.rng = np.random.default_rng(c.seed)
-        self.arms = ArmMotion(self.rng, limits, c.arm_fraction)
+        self.arms = ArmTrajectory(self.rng, limits, c.arm_fraction)
         self.every = max(1, round(c.resample_s * c.rate_hz))
         self.next_draw = 0  # tick of the next command
         self.drawn_ns = -1  # sim time of the tick the command was drawn at [ns]

@@ -3,7 +3,7 @@
 The paper's stable-range sweep (`sweep_ranges`): one dimension at a time
 (torso height h, roll, pitch, yaw), the others at NEUTRAL with zero velocity. One fresh
 robot per dimension and direction (8 in all, over the worker pool), arms moving as in the
-tracking bench (`bench.ArmMotion`).
+tracking bench (`ArmTrajectory`).
 The command starts at the nominal value and steps outwards by `step_h` [m] / `step_angle`
 [rad] up to `SWEEP_LIMITS` (wider than the command ranges; the bench calls the backend
 directly, so nothing clamps the command, and the backend's own rate limiter and governor
@@ -27,10 +27,11 @@ import numpy as np
 
 from common import robot
 from common.commands import NEUTRAL
+from training.lbc.arm_motion import ArmTrajectory
 
 from .backend import Proprio
-from .bench import STEPS_PER_TICK, ArmMotion, free_base_sim, lbc_model, make_backend, sim_errors
 from .metrics import METRICS, torso_rpy
+from .rig import STEPS_PER_TICK, free_base_sim, lbc_model, make_backend, sim_errors
 
 #: Swept dimension -> (Command field, its error in StepErrors).
 SWEEP_DIMS: Final = {
@@ -114,7 +115,7 @@ def _sweep_one(a: SweepArgs) -> list[Hold]:
     sim = free_base_sim()
     sim.reset(int(rng.integers(1 << 31)))
     lbc = make_backend(a.backend, a.checkpoint, lbc_model(a.backend), a.model)
-    arms = ArmMotion(rng, sim.index.body_ctrl_range[robot.UPPER], a.arm_fraction)
+    arms = ArmTrajectory(rng, sim.index.body_ctrl_range[robot.UPPER], a.arm_fraction)
     lbc.reset(Proprio.from_sim(sim.state()))
     ticks, window = round(a.hold_s * 50), max(1, round(a.window_s * 50))
     holds: list[Hold] = []

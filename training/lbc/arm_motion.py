@@ -6,6 +6,10 @@ random postures within `fraction` of each joint's range around the default pose,
 `period_s` long). When recordings are given (`ArmConfig.mcap`), a share `replay_prob` of
 the episodes instead replays the 14 arm columns of `state/joints` from the project's own
 MCAP files (resampled to 50 Hz, a random clip and start per episode, looped).
+
+`ArmTrajectory` is the same kind of motion for one robot as a function of time, with a fixed
+move length and no replay: the disturbance of the LBC tracking bench, its range sweep and
+the `lbc-exercise` service (services/lbc). Both draw their postures in `posture_range`.
 """
 
 from __future__ import annotations
@@ -13,12 +17,14 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
 from common import robot
 
 log = logging.getLogger(__name__)
+_S = TypeVar("_S", float, np.ndarray)
 
 
 @dataclass(frozen=True)
@@ -70,8 +76,39 @@ def load_arm_clips(source: str | Path, rate_hz: float = 50.0) -> list[np.ndarray
     return clips
 
 
-def _min_jerk(s: np.ndarray) -> np.ndarray:
+def _min_jerk(s: _S) -> _S:
     return 10 * s**3 - 15 * s**4 + 6 * s**5
+
+
+def posture_range(limits: np.ndarray, fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi), each (14,): `fraction` of each arm joint's range (`limits`, (14, 2) [rad])
+    about the default pose, cut to the limits."""
+    default = np.array(robot.DEFAULT_POSE[robot.UPPER])
+    half = fraction * (limits[:, 1] - limits[:, 0]) / 2
+    return np.maximum(default - half, limits[:, 0]), np.minimum(default + half, limits[:, 1])
+
+
+class ArmTrajectory:
+    """One robot's arm targets at time t [s] (`arms(t)`, t not decreasing): minimum-jerk
+    moves between random postures (`posture_range`), each `period_s` long, from the default
+    pose."""
+
+    def __init__(self, rng: np.random.Generator, rng_limits: np.ndarray, fraction: float,
+                 period_s: float = 1.5) -> None:  # fmt: skip
+        self.rng, self.period = rng, period_s
+        self.lo, self.hi = posture_range(rng_limits, fraction)
+        self.a = np.array(robot.DEFAULT_POSE[robot.UPPER])
+        self.b = self._draw()
+        self.t0 = 0.0
+
+    def _draw(self) -> np.ndarray:
+        return self.rng.uniform(self.lo, self.hi)
+
+    def __call__(self, t: float) -> np.ndarray:
+        while t - self.t0 >= self.period:
+            self.a, self.b, self.t0 = self.b, self._draw(), self.t0 + self.period
+        s = (t - self.t0) / self.period
+        return self.a + (self.b - self.a) * _min_jerk(s)
 
 
 class ArmMotion:
@@ -81,9 +118,7 @@ class ArmMotion:
                  dt: float = 0.02, clips: list[np.ndarray] | None = None) -> None:  # fmt: skip
         self.cfg, self.n, self.dt, self.rng = cfg, n, dt, rng
         self.default = np.array(robot.DEFAULT_POSE[robot.UPPER])
-        half = cfg.fraction * (limits[:, 1] - limits[:, 0]) / 2
-        self.lo = np.maximum(self.default - half, limits[:, 0])
-        self.hi = np.minimum(self.default + half, limits[:, 1])
+        self.lo, self.hi = posture_range(limits, cfg.fraction)
         self.limits = limits
         self.clips = clips or []
         self.a = np.tile(self.default, (n, 1))

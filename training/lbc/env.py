@@ -15,9 +15,9 @@ Observation groups (all float32):
 - "privileged" (N, 11): pelvis linear velocity (pelvis frame) 3, pelvis height, torso
   height, torso roll/pitch/yaw (heading frame) 3, friction, base mass offset / 5 kg, motor
   strength - 1.
-- "student" (N, 160): services/lbc/rl.py's layout (the policy group's first 58 without the
-  contact bits, then the proprio (51) of steps t-1 and t-2), built exactly as its
-  `ObsBuilder` builds it at deployment (tests compare the two).
+- "student" (N, 160): student.py's layout (the policy group's first 58 without the
+  contact bits, then the proprio (51) of steps t-1 and t-2), built exactly as the rl
+  backend's `ObsBuilder` builds it at deployment (tests compare the two).
 
 Episodes end on the fallen rule (DESIGN §4b: pelvis z < 0.18 m or gravity z > -0.25), on
 unstable physics (terminated), or after `episode_s` (time-out). Ended robots are reset
