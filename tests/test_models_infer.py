@@ -10,8 +10,8 @@ from training.models import HTD, Actor, preset  # noqa: E402
 from training.models.htd import example_obs  # noqa: E402
 from training.models.infer import (  # noqa: E402
     Bf16Backbone,
-    _ConstQueryCrossAttention,
-    _ConstQueryDecoderLayer,
+    ConstQueryCrossAttention,
+    ConstQueryDecoderLayer,
 )
 from training.models.layers import Attention, DecoderLayer, EncoderLayer, Stack  # noqa: E402
 
@@ -89,8 +89,8 @@ def test_actor_is_a_snapshot_without_dream_heads():
     assert len(actor.model.dreams) == 0 and actor.model.teacher is None
     folded = [type(m) for m in actor.model.modules()]
     # 7 slot tokenizers + 4 action experts; the first decoder layer
-    assert folded.count(_ConstQueryCrossAttention) == 11
-    assert folded.count(_ConstQueryDecoderLayer) == 1
+    assert folded.count(ConstQueryCrossAttention) == 11
+    assert folded.count(ConstQueryDecoderLayer) == 1
     assert len(model.dreams) > 0 and model.teacher is not None  # the model is untouched
     obs = example_obs(model)
     before = actor(obs)

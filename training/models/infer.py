@@ -101,7 +101,7 @@ class Bf16Backbone(nn.Module):
         return self.net.features(self.net.normalize(x).to(torch.bfloat16)).float()
 
 
-class _ConstQueryCrossAttention(nn.Module):
+class ConstQueryCrossAttention(nn.Module):
     """A CrossAttention block whose queries are learned constants (slot tokenizers and
     readouts): their LayerNorm and query projection are computed once."""
 
@@ -122,7 +122,7 @@ class _ConstQueryCrossAttention(nn.Module):
         return x + b.ffn(b.ln_ffn(x))
 
 
-class _ConstQueryDecoderLayer(nn.Module):
+class ConstQueryDecoderLayer(nn.Module):
     """The first decoder layer, whose input is the trunk's learned queries: its
     self-attention block and its cross-attention query projection are computed once."""
 
@@ -151,14 +151,14 @@ def fold_constant_queries(model: HTD) -> None:
     assert not model.training
     for mod in list(model.modules()):
         if isinstance(mod, SlotTokenizer):
-            mod.block = _ConstQueryCrossAttention(mod.block, mod.slots.weight)  # type: ignore[assignment]
+            mod.block = ConstQueryCrossAttention(mod.block, mod.slots.weight)  # type: ignore[assignment]
         elif isinstance(mod, Readout):
-            mod.block = _ConstQueryCrossAttention(mod.block, mod.queries.weight)  # type: ignore[assignment]
+            mod.block = ConstQueryCrossAttention(mod.block, mod.queries.weight)  # type: ignore[assignment]
     dec = model.trunk.decoder
     if dec is not None:
         first = dec.layers[0]
         assert isinstance(first, DecoderLayer)
-        dec.layers[0] = _ConstQueryDecoderLayer(first, model.trunk.queries.weight)
+        dec.layers[0] = ConstQueryDecoderLayer(first, model.trunk.queries.weight)
 
 
 class _Positional(nn.Module):
