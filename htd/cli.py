@@ -53,14 +53,14 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     from common.bus import ZenohBus
     from common.config import from_dict, load_toml, merge, parse_overrides
-    from htd.registry import service_class
+    from services.registry import service_class
 
     data: dict[str, Any] = {}
     kind = args.kind
     if args.profile:
         from common.supervisor import load_profile
 
-        profile = load_profile(args.profile)
+        profile = load_profile(args.profile, resolve=service_class)
         name = args.name or args.kind
         specs = {s.name: s for s in profile.service}
         if name not in specs:
@@ -85,8 +85,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_up(args: argparse.Namespace) -> int:
     from common.supervisor import Supervisor, load_profile
+    from services.registry import service_class
 
-    profile = load_profile(args.profile, overrides=[*bus_overrides(args), *(args.set or [])])
+    profile = load_profile(
+        args.profile, overrides=[*bus_overrides(args), *(args.set or [])], resolve=service_class
+    )
     return Supervisor(profile).up(duration=args.duration)
 
 
@@ -159,7 +162,7 @@ def check_checkpoint(path: str) -> None:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from htd.collect import check_task
-    from services.policy.eval import eval_main
+    from htd.eval import eval_main
 
     check_task(args.task)
     for ckpt in ([args.checkpoint] if args.checkpoint else []) + list(args.compare or []):

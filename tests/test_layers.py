@@ -72,8 +72,11 @@ def upward(imp: Import) -> bool:
 
 
 def private(imp: Import, root: Path) -> bool:
-    """A `_name` imported from another module (a submodule named `_x` is not a name)."""
+    """A `_name` imported from another of the project's modules (a submodule named `_x` is
+    not a name; third-party code is its own business)."""
     if imp.name is None or not imp.name.startswith("_") or imp.name.startswith("__"):
+        return False
+    if imp.target.split(".")[0] not in ALLOWED:
         return False
     if imp.target == imp.module:
         return False

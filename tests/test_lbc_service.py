@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from common import robot
+from common.commands import Command
 from common.config import ConfigError
 from common.g1.model import G1ModelConfig
 from common.membus import MemBus
@@ -23,7 +24,6 @@ from common.messages import (
 )
 from common.service import Tick
 from services.lbc.backend import Proprio
-from services.lbc.commands import Command
 from services.lbc.metrics import torso_height
 from services.lbc.service import LBCConfig, LBCService
 from services.sim.physics import Physics, PhysicsConfig

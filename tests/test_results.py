@@ -14,7 +14,7 @@ from common.config import ConfigError
 from htd import results
 from htd.cli import parse_args
 from htd.collect import build_profile
-from services.policy.eval import summarize
+from htd.eval import summarize
 from training.synthetic import EpisodeWriter
 
 
