@@ -20,7 +20,7 @@ N_KEYPOINTS: Final = 21  # MediaPipe / OpenXR-style hand keypoint order
 class Clock(Message):
     """Lockstep tick from the sim: physics step index; header sim_ns is its time."""
 
-    step = Field("<i8", (), "physics step index since the episode start")
+    step = Field("<i8", (), "physics step index since the sim started (not reset per episode)")
     dt_ns = Field("<i8", (), "physics period in [ns]")
 
 

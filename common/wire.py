@@ -5,8 +5,9 @@ Layout of one message (all integers little-endian), see docs/wire-format.md:
     offset  size  field
     0       4     magic b"HTDM"
     4       2     format version (uint16, = 1)
-    6       2     flags (uint16; 0 in version 1, bit 0 reserved for shared-memory pool refs)
-    8       8     schema hash (uint64, blake2b-8 of the message's canonical schema string)
+    6       2     flags (uint16; 0 in version 1, bit 0 reserved for shared-memory pool refs;
+                  a decoder refuses nonzero flags)
+    8       8     schema hash (uint64: blake2b(schema, digest_size=8), read little-endian)
     16      8     sequence number (uint64, per publisher, starts at 0)
     24      8     sim stamp in [ns] (int64)
     32      8     wall stamp in [ns] (int64, time.time_ns() at send)
@@ -56,6 +57,12 @@ class BadSchema(WireError):
 
 class BadSize(WireError):
     reason = "size"
+
+
+class BadFlags(WireError):
+    """Reserved flag bits set (bit 0 is the future shared-memory-pool variant)."""
+
+    reason = "flags"
 
 
 def _align(n: int) -> int:
@@ -407,6 +414,8 @@ def read_header(data: bytes | bytearray | memoryview) -> tuple[Any, ...]:
         raise BadMagic(f"magic {fields[0]!r}, expected {MAGIC!r}")
     if fields[1] != VERSION:
         raise BadVersion(f"format version {fields[1]}, this build reads {VERSION}")
+    if fields[2] != 0:
+        raise BadFlags(f"flags {fields[2]:#06x}: reserved bits set, version {VERSION} uses none")
     return fields
 
 

@@ -9,12 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from mcap.reader import make_reader
 
 from common import messages as m
-from common.wire import decode_any
 from services.recorder.recorder import Recorder
 from services.recorder.service import RecorderConfig
+from tests.helpers import dataset_cfg, latest_at, session_file
 from training import episodes as episodes_mod
 from training.dataset import ChunkDataset, StepSampler, episode_stats, split_episodes
 from training.episodes import (
@@ -26,7 +25,6 @@ from training.episodes import (
     load_episode,
     load_file_episodes,
     read_metadata,
-    suffix_of,
     tick_times_ns,
 )
 from training.models import preset
@@ -35,7 +33,7 @@ from training.synthetic import EpisodeWriter, write_synthetic_episode
 from training.train import wanted
 
 MS = 1_000_000
-CFG = preset("htd_no_touch_td", cameras=("head_left",), image_hw=(32, 32), horizon=3)
+CFG = dataset_cfg()
 
 
 def _write_handmade(path: Path) -> None:
@@ -114,17 +112,6 @@ def test_chunks_are_the_future_commands_and_padding_repeats_the_last(tmp_path: P
     assert ds[0]["head_left"].shape == (3, 32, 32)
 
 
-def _latest_at(path: Path, t_ns: int) -> dict[str, m.Message]:
-    """The newest message of each key at or before t_ns, straight from the MCAP file."""
-    best: dict[str, tuple[int, bytes]] = {}
-    with open(path, "rb") as f:
-        for _, ch, msg in make_reader(f).iter_messages(log_time_order=True):
-            s = suffix_of(ch.topic)
-            if msg.publish_time <= t_ns and (s not in best or msg.publish_time >= best[s][0]):
-                best[s] = (msg.publish_time, msg.data)
-    return {s: decode_any(d) for s, (_, d) in best.items()}
-
-
 def test_build_observation_matches_the_dataset(tmp_path: Path) -> None:
     """The policy's path (live messages -> build_observation) equals the training samples."""
     cfg = preset("htd", image_hw=(32, 40), horizon=4)
@@ -133,7 +120,7 @@ def test_build_observation_matches_the_dataset(tmp_path: Path) -> None:
     stats = episode_stats([ep])
     ds = ChunkDataset([ep], stats, cfg)
     for t in (0, 7, 20):
-        obs = build_observation(_latest_at(path, int(ep.arrays["t_ns"][t])), stats, cfg)
+        obs = build_observation(latest_at(path, int(ep.arrays["t_ns"][t])), stats, cfg)
         sample = ds[t]
         assert set(obs) == {*cfg.cameras, "proprio_body", "proprio_hand", "hand_force", "tactile"}
         for k, v in obs.items():
@@ -305,48 +292,6 @@ def test_a_file_the_recorder_never_closed_is_judged_by_its_events(tmp_path: Path
     assert _complete(events_only("plain"))  # no episode events: not an episode recording
 
 
-#: the episodes of `_session`: seed, start and stop [ms] (None: no stop), stop reason
-SESSION = [(7, 0, 300, "done"), (8, 400, None, ""), (9, 600, 1000, "request")]
-
-
-def _session(folder: Path) -> Path:
-    """A session file (split = "none") as the recorder writes it, holding the episodes of
-    `SESSION`: every stream every 10 ms from 0 to 1100 ms, carrying the seed of the episode
-    it is in (-1 between episodes) in its values. Seed 8's episode has no stop (the sim
-    restarted): cut short. Small chunks, so that most hold no episode event."""
-    cfg = RecorderConfig(out_dir=str(folder), split="none", chunk_size=4096)
-    rec = Recorder(cfg)  # type: ignore[arg-type]
-    seqs: dict[str, int] = {}
-
-    def feed(topic: m.Topic, msg: m.Message, t_ms: int) -> None:
-        seq = seqs[topic.suffix] = seqs.get(topic.suffix, -1) + 1
-        rec.feed(topic.suffix, msg.encode(seq, t_ms * MS, 0), time.time_ns())
-
-    starts = {start: (k, seed) for k, (seed, start, _, _) in enumerate(SESSION)}
-    stops = {stop: (k, seed, why) for k, (seed, _, stop, why) in enumerate(SESSION)
-             if stop is not None}  # fmt: skip
-    value = -1
-    for t in range(0, 1110, 10):
-        if t in starts:
-            k, value = starts[t]
-            feed(m.EPISODE, m.EpisodeEvent(event=0, task=b"insert_t", seed=value, episode=k), t)
-        feed(m.JOINTS, m.JointState(q=np.full(53, float(value))), t)
-        feed(m.BASE, m.BaseState(gravity=[0, 0, -1.0]), t)
-        feed(m.CAMERA_HEAD_LEFT, m.Image(rgb=np.full((32, 32, 3), value + 1, np.uint8)), t)
-        feed(m.CMD_BODY, m.BodyCommand(vel=[value, 0, 0], height=0.7), t)
-        feed(m.CMD_WRIST, m.WristCommand(quat=[[1, 0, 0, 0]] * 2), t)
-        feed(m.CMD_HAND, m.HandCommand(keypoints=np.full((2, 21, 3), value)), t)
-        if t in stops:
-            k, seed, why = stops[t]
-            feed(m.EPISODE, m.EpisodeEvent(event=1, task=b"insert_t", seed=seed, episode=k,
-                                           success=int(why == "done"), reason=why.encode()),
-                 t)  # fmt: skip
-            value = -1
-    rec.close()
-    (path,) = folder.glob("session_*.mcap")
-    return path
-
-
 def _seeds(eps: list[episodes_mod.Episode]) -> list[int]:
     return [int(ep.meta["seed"]) for ep in eps]
 
@@ -356,7 +301,7 @@ def test_a_session_file_is_cut_into_its_episodes(
 ) -> None:
     """One episode per start/stop window, each with its own frames and judged by its own
     stop; the complete ones pass the default filter."""
-    path = _session(tmp_path / "rec")
+    path = session_file(tmp_path / "rec")
     assert json.loads(read_metadata(path)["recorder"]["config"])["split"] == "none"
     assert [(w.start // MS, w.stop, w.info["seed"]) for w in episode_windows(path)] == [
         (0, 300 * MS, 7), (400, None, 8), (600, 1000 * MS, 9)]  # fmt: skip

@@ -10,13 +10,14 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from tests.helpers import SESSION, dataset_cfg, session_file
 from training.cli import train_main
 from training.episodes import load_episode, load_file_episodes
 from training.lerobot_export import DATA_FILE, EPISODES_FILE, export_lerobot
 from training.models import preset
 from training.synthetic import write_synthetic_dataset
 
-from .test_dataset_episodes import CFG, SESSION, _session
+CFG = dataset_cfg()
 
 pq = pytest.importorskip("pyarrow.parquet")
 
@@ -55,7 +56,7 @@ def test_every_episode_of_a_session_file_is_exported(tmp_path: Path) -> None:
     with its own frames, in file order, after the episodes of the files before it."""
     single = write_synthetic_dataset(tmp_path / "rec", episodes=1, seconds=0.5,
                                      camera_hw=(32, 32))  # fmt: skip
-    session = _session(tmp_path / "rec")
+    session = session_file(tmp_path / "rec")
     info = export_lerobot([*single, session], tmp_path / "lerobot", CFG)
     eps, _ = load_file_episodes(session, CFG)
     lengths = [16, *(len(ep) for ep in eps)]

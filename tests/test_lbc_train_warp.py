@@ -60,6 +60,31 @@ def test_warp_steps_the_same_randomized_robots_as_the_mujoco_loop(pair) -> None:
     assert np.all(f_w.sum(axis=1) > 200.0)  # the feet carry the robot (~35 kg)
 
 
+@pytest.mark.gpu
+def test_warp_on_cuda_steps_the_same_robots_as_the_mujoco_loop(model) -> None:  # type: ignore[no-untyped-def]
+    """The engine at scale: MuJoCo Warp on the GPU (skipped without CUDA), same env and
+    actions as the CPU loop. Looser than the Warp-CPU comparison above: the GPU's float32
+    reductions run in another order."""
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING
+    wp.init()
+    if wp.get_cuda_device_count() == 0:
+        pytest.skip("no CUDA device")
+    cpu = LBCEnv(ENV, model)
+    gpu_cfg = EnvConfig(**{**ENV.__dict__, "physics": "warp", "device": "cuda:0"})
+    gpu = LBCEnv(gpu_cfg, build_training_model("rigid"))
+    assert str(gpu.physics.device) == "cuda:0"
+    rng = np.random.default_rng(0)
+    for k in range(25):
+        a = rng.normal(scale=0.2, size=(N, 15))
+        _, rew_c, done_c, _ = cpu.step(a)
+        _, rew_g, done_g, _ = gpu.step(a)
+        assert not done_c.any() and not done_g.any()
+        np.testing.assert_allclose(gpu.qpos, cpu.qpos, atol=5e-3, err_msg=f"step {k}")
+        np.testing.assert_allclose(rew_g, rew_c, rtol=0.05, atol=5e-3, err_msg=f"step {k}")
+
+
 def _lay_down(env: LBCEnv, z: float) -> None:
     d = env.physics.d  # type: ignore[attr-defined]
     q = d.qpos.numpy()

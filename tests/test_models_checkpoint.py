@@ -6,6 +6,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from tests.helpers import TINY  # noqa: E402
 from training.models import (  # noqa: E402
     HTD,
     build_model,
@@ -14,8 +15,6 @@ from training.models import (  # noqa: E402
     save_checkpoint,
 )
 from training.models.bench import example_batch  # noqa: E402
-
-from .test_models_htd import TINY  # noqa: E402
 
 
 @pytest.mark.parametrize("name", ["htd", "act_touch"])

@@ -4,33 +4,11 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from tests.helpers import TINY  # noqa: E402
 from training.models import HTD, PRESETS, preset  # noqa: E402
 from training.models.bench import example_batch, example_obs  # noqa: E402
 from training.models.ema import ema_update_  # noqa: E402
 
-TINY = dict(
-    image_hw=(32, 32),
-    backbone_stages=1,
-    horizon=3,
-    d_model=32,
-    n_heads=4,
-    d_ffn=64,
-    enc_layers=1,
-    dec_layers=1,
-    dim_hand_act=6,
-    tokens_head=4,
-    tokens_wrist=2,
-    tokens_proprio=2,
-    tokens_force=2,
-    tokens_tactile=3,
-    out_tokens_wrist=2,
-    out_tokens_torso=1,
-    out_tokens_base=1,
-    out_tokens_hand=2,
-    latent_dim=8,
-    tactile_channels=4,
-    dropout=0.0,
-)
 TOUCH_KEYS = {"tactile", "hand_force"}
 
 

@@ -6,6 +6,7 @@ torch = pytest.importorskip("torch")
 
 from torch import nn  # noqa: E402
 
+from tests.helpers import TINY  # noqa: E402
 from training.models import HTD, Actor, preset  # noqa: E402
 from training.models.bench import example_obs  # noqa: E402
 from training.models.infer import (  # noqa: E402
@@ -14,8 +15,6 @@ from training.models.infer import (  # noqa: E402
     _ConstQueryDecoderLayer,
 )
 from training.models.layers import Attention, DecoderLayer, EncoderLayer, Stack  # noqa: E402
-
-from .test_models_htd import TINY  # noqa: E402
 
 
 @pytest.fixture(autouse=True)

@@ -246,7 +246,7 @@ def test_the_service_chunk_equals_the_model_on_the_dataset_sample(tmp_path: Path
     """Messages from an MCAP file through the bus into the service give exactly the chunk
     the trained model predicts on the dataset's sample for the same instant."""
     from common.config import from_dict
-    from tests.test_dataset_episodes import _latest_at
+    from tests.helpers import latest_at
     from training.config import TrainConfig
     from training.dataset import ChunkDataset
     from training.episodes import load_episode
@@ -272,7 +272,7 @@ def test_the_service_chunk_equals_the_model_on_the_dataset_sample(tmp_path: Path
     try:
         for t in (0, 3, 12):  # frames at 0, 100, 400 ms
             t_ns = int(ep.arrays["t_ns"][t])
-            for suffix, msg in _latest_at(path, t_ns).items():
+            for suffix, msg in latest_at(path, t_ns).items():
                 topic = m.topic_for(suffix)
                 assert topic is not None
                 rig.put(topic, msg, msg.sim_ns)

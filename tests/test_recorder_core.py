@@ -4,9 +4,7 @@ bad-buffer accounting, include/exclude, and a full disk."""
 from __future__ import annotations
 
 import json
-import subprocess
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -233,22 +231,6 @@ def test_an_episode_the_sim_stopped_on_shutdown_is_marked_incomplete(tmp_path: P
     assert len(msgs) == 3
     ep = meta["episode"][0]
     assert ep["complete"] == "false" and ep["reason"] == "shutdown"
-
-
-@pytest.fixture
-def tiny_disk(tmp_path: Path) -> Iterator[Path]:
-    """A 1 MiB tmpfs (needs root and mount rights; skipped otherwise)."""
-    d = tmp_path / "tiny"
-    d.mkdir()
-    r = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(d)], capture_output=True
-    )
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs: {r.stderr.decode().strip()}")
-    try:
-        yield d
-    finally:
-        subprocess.run(["umount", "-l", str(d)], check=False)
 
 
 def test_a_full_disk_stops_recording_cleanly_and_keeps_the_file(tiny_disk: Path) -> None:

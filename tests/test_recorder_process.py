@@ -17,7 +17,6 @@ from mcap.reader import make_reader
 from common import messages as m
 from common.wire import decode_any
 from tests.conftest import ROOT, htd_cmd, wait_for
-from tests.test_recorder_core import tiny_disk  # noqa: F401  (fixture)
 
 N = 30
 JUMP_AT, JUMP = 10, 3  # cmd/body skips 3 sequence numbers before its 11th message

@@ -77,8 +77,9 @@ def test_grip_pose_curls_only_index_and_thumb() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="the pinched block pivots and often lands on the slot wall", strict=False)
-def test_one_episode_in_the_harness_succeeds() -> None:
+def test_the_scripted_operator_inserts_the_block_on_seed_0_in_the_harness() -> None:
+    """The whole teleop chain in the in-process lockstep harness (deterministic for a seed):
+    seed 0 is one of the 19 of seeds 0-19 on which the operator inserts the T (README)."""
     from services.teleop.harness import Harness
 
     h = Harness()
@@ -86,4 +87,5 @@ def test_one_episode_in_the_harness_succeeds() -> None:
         r = h.run_episode(0, verbose=False)
     finally:
         h.close()
-    assert r.success, (r.score, r.best_score, r.reason)
+    assert r.success and r.reason == "done", (r.score, r.best_score, r.reason)
+    assert r.t_end < h.episode_s

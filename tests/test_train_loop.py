@@ -176,10 +176,10 @@ def test_episode_filter_without_metadata_reads_the_events(tmp_path: Path) -> Non
 def test_training_takes_every_complete_episode_of_a_session_file(tmp_path: Path) -> None:
     """A session file (`htd record --split none`) of three episodes, one cut short, beside
     a per-episode file: training takes the session's two complete episodes and the file."""
-    from tests.test_dataset_episodes import _session
+    from tests.helpers import session_file
 
     data = tmp_path / "data"
-    _session(data / "session")
+    session_file(data / "session")
     write_synthetic_episode(data / "per_episode.mcap", seed=3, seconds=0.5)
     model = {"cameras": ("head_left",), "image_hw": (32, 32), "horizon": 3}
     cfg = TrainConfig(preset="htd_no_touch_td", model=model, data=str(data),

@@ -5,39 +5,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rerun as rr
-from mcap.writer import Writer
 
 from common import messages as M
 from common.bus import BusConfig
 from common.config import ConfigError
-from common.mcap_format import MESSAGE_ENCODING, SCHEMA_ENCODING, schema_bytes
 from common.robot import N_JOINTS, N_TAXELS, patch
 from services.viewer.bridge import Bridge, BridgeConfig, RateLimiter, hand_actuated, region_sums
 from services.viewer.cli import view_main
-from services.viewer.synthetic import encoded
-
-WALL0 = 1_700_000_000_000_000_000
-
-
-def write_mcap(path: Path, ticks: int) -> None:
-    """A recorder-style file (common/mcap_format.py) of synthetic traffic, plus a channel
-    of another encoding that the viewer must skip."""
-    with open(path, "wb") as f:
-        w = Writer(f)
-        w.start()
-        chans: dict[str, int] = {}
-        for suffix, data, sim_ns in encoded(ticks):
-            if suffix not in chans:
-                topic = M.topic_for(suffix)
-                assert topic is not None
-                sid = w.register_schema(
-                    topic.type.__name__, SCHEMA_ENCODING, schema_bytes(topic.type)
-                )
-                chans[suffix] = w.register_channel(f"htd/g1/{suffix}", MESSAGE_ENCODING, sid)
-            w.add_message(chans[suffix], WALL0 + sim_ns, data, sim_ns)
-        other = w.register_channel("/foxglove/episode", "protobuf", 0)
-        w.add_message(other, WALL0, b"not htd-wire", 0)
-        w.finish()
+from tests.helpers import WALL0, write_mcap
 
 
 def rrd_entities(path: Path) -> set[str]:

@@ -74,7 +74,7 @@ def test_serve_binds_loopback_and_the_server_ends_with_the_viewer() -> None:
 
 
 def test_a_serving_replay_leaves_no_process_behind(tmp_path: Path) -> None:
-    from tests.test_viewer_bridge import write_mcap
+    from tests.helpers import write_mcap
 
     src = tmp_path / "ep.mcap"
     write_mcap(src, ticks=100)

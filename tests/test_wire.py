@@ -19,6 +19,7 @@ from common.wire import (
     HEADER_SIZE,
     MAGIC,
     REGISTRY,
+    BadFlags,
     BadMagic,
     BadSchema,
     BadSize,
@@ -124,6 +125,27 @@ def test_wrong_header_fields_are_named() -> None:
         m.HandForce.decode(bytes(data[:-1]))
     with pytest.raises(BadSize):
         m.HandForce.decode(bytes(data) + b"\0")
+
+
+@pytest.mark.parametrize("flags", [1, 2, 0x8000])
+def test_reserved_flags_are_refused_and_counted_as_flags(flags: int) -> None:
+    from common.membus import MemBus
+
+    good = m.HandForce(force=np.ones(6)).encode(seq=0)
+    bad = bytearray(m.HandForce(force=np.ones(6)).encode(seq=1))
+    struct.pack_into("<H", bad, 6, flags)
+    with pytest.raises(BadFlags, match="reserved"):
+        m.HandForce.decode(bytes(bad))
+    with pytest.raises(BadFlags):
+        decode_any(bytes(bad))
+    with MemBus() as bus:
+        sub = bus.subscriber(m.HAND_FORCE_LEFT, mode="fifo")
+        bus.inject(m.HAND_FORCE_LEFT, bytes(bad))
+        bus.inject(m.HAND_FORCE_LEFT, good)
+        got = sub.try_recv()  # the flagged buffer is dropped, the next one decodes
+        assert got is not None and got.seq == 0
+        assert sub.try_recv() is None
+        assert dict(sub.counters.bad) == {"flags": 1} and sub.counters.received == 1
 
 
 def test_encoder_reuses_its_buffer_and_follows_dims() -> None:
