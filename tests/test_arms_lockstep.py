@@ -7,6 +7,7 @@ import subprocess
 
 import mujoco
 import numpy as np
+import pytest
 
 from common import messages as m
 from common import robot
@@ -61,6 +62,7 @@ hands = ["fist", "open"]
 """
 
 
+@pytest.mark.slow  # ~15 s; test_sim_service keeps the lockstep sim across processes
 def test_wrist_and_hand_commands_move_the_sim(procs, rendezvous, tmp_path) -> None:
     """The shipped arms-lockstep profile plus a lockstep commander, all as processes."""
     path = tmp_path / "arms.toml"

@@ -66,6 +66,7 @@ def test_malformed_buffers_on_the_wire_are_counted(procs, rendezvous) -> None:
         assert set(sub.counters.bad) == {"size", "schema"}
 
 
+# ~6.5 s, kept in the default suite: the only test of echo/hz/ps against a service process
 def test_echo_hz_and_ps_see_a_running_service(procs, rendezvous) -> None:
     bus = ["--bus", f"rendezvous={rendezvous}"]
     procs.append(subprocess.Popen(htd_cmd("run", "talker", "--set", "rate_hz=100", *bus), cwd=ROOT))

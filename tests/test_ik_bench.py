@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-import pytest
-
 from services.ik.bench import run_bench
 
 
-@pytest.mark.slow
 def test_bench_runs() -> None:
     out = run_bench(n=20, n_full=5)
     assert set(out) >= {

@@ -7,6 +7,7 @@ from __future__ import annotations
 import subprocess
 
 import numpy as np
+import pytest
 
 from common import messages as m
 from common import robot
@@ -18,6 +19,7 @@ SEGMENT_S = 4.0  # the profile's resample_s
 SIM_S = 3 * SEGMENT_S
 
 
+@pytest.mark.slow  # ~14 s; test_sim_service keeps the lockstep sim across processes
 def test_lbc_keeps_the_robot_up_under_random_commands_in_lockstep(procs, rendezvous, tmp_path):  # type: ignore[no-untyped-def]
     text = (ROOT / "htd" / "profiles" / "lbc-lockstep.toml").read_text()
     path = tmp_path / "lbc.toml"

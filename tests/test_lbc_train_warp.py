@@ -19,6 +19,11 @@ from training.lbc.train import RunConfig, train_teacher
 
 pytest.importorskip("mujoco_warp")
 
+#: Warp compiles its kernels on first use: the first Warp test costs ~60 s with a cold kernel
+#: cache (~/.cache/warp), ~8 s with a warm one. The engine's tests are `slow` for that; the
+#: config checks below build no Warp data and stay in the default suite.
+warp_physics = pytest.mark.slow
+
 N = 3
 ENV = EnvConfig(num_envs=N, seed=7, randomization=RandomizationConfig(noise=False, push_vel=0.0))
 
@@ -36,6 +41,7 @@ def pair(model):  # type: ignore[no-untyped-def]
     return cpu, warp
 
 
+@warp_physics
 def test_warp_steps_the_same_randomized_robots_as_the_mujoco_loop(pair) -> None:  # type: ignore[no-untyped-def]
     cpu, warp = pair
     r_cpu, r_warp = cpu.randomizer, warp.randomizer
@@ -60,6 +66,7 @@ def test_warp_steps_the_same_randomized_robots_as_the_mujoco_loop(pair) -> None:
     assert np.all(f_w.sum(axis=1) > 200.0)  # the feet carry the robot (~35 kg)
 
 
+@warp_physics
 @pytest.mark.gpu
 def test_warp_on_cuda_steps_the_same_robots_as_the_mujoco_loop(model) -> None:  # type: ignore[no-untyped-def]
     """The engine at scale: MuJoCo Warp on the GPU (skipped without CUDA), same env and
@@ -94,6 +101,7 @@ def _lay_down(env: LBCEnv, z: float) -> None:
     d.qpos.assign(q)
 
 
+@warp_physics
 def test_warp_fallen_robot_terminates_and_counts_floor_contacts(pair) -> None:  # type: ignore[no-untyped-def]
     _, warp = pair
     _lay_down(warp, 0.25)
@@ -105,6 +113,7 @@ def test_warp_fallen_robot_terminates_and_counts_floor_contacts(pair) -> None:  
     assert warp.physics.healthy.all()
 
 
+@warp_physics
 def test_warp_world_out_of_constraint_rows_is_ended_not_stepped_on(pair) -> None:  # type: ignore[no-untyped-def]
     _, warp = pair
     before = warp.physics.overflow_worlds
@@ -116,6 +125,7 @@ def test_warp_world_out_of_constraint_rows_is_ended_not_stepped_on(pair) -> None
     assert warp.qpos[0, 2] > 0.6
 
 
+@warp_physics
 def test_ppo_iterations_on_warp_physics(tmp_path: Path) -> None:
     ppo = PPOConfig(steps_per_env=6, actor_hidden=(32, 32), critic_hidden=(32, 32),
                     num_learning_epochs=1, num_mini_batches=2)  # fmt: skip

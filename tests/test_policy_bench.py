@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import pytest
-
 from services.policy.bench import gap_report, gap_slots, missed, run_bench
 
 
@@ -15,7 +13,6 @@ def test_missed_ticks_count_the_30_hz_slots_without_a_chunk() -> None:
     assert missed([0, 20 * ms, 60 * ms, 80 * ms])[0] == 0  # the 20/40 ms pattern of 50 Hz ticks
 
 
-@pytest.mark.slow
 def test_gap_slots_are_not_hidden_by_an_extra_chunk() -> None:
     slot = 1e9 / 30
     ns = [int(i * slot) for i in range(10)] + [int(13 * slot), int(13.5 * slot), int(14 * slot)]
@@ -27,6 +24,8 @@ def test_gap_slots_are_not_hidden_by_an_extra_chunk() -> None:
 
 
 def test_hot_swaps_refuse_every_bad_checkpoint() -> None:
-    r = run_bench("htd", tiny=True, swaps=4, settle_s=0.3, baseline_s=1.0)
-    assert r["swaps"] == 4 and r["bad_refused"] == 1 and r["valid_swapped"] == 3
+    """Kept in the default suite (~10 s): the only test of the policy service as a process
+    on zenoh there (`htd eval`'s is slow). One pass over b, bad, a."""
+    r = run_bench("htd", tiny=True, swaps=3, settle_s=0.3, baseline_s=0.5)
+    assert r["swaps"] == 3 and r["bad_refused"] == 1 and r["valid_swapped"] == 2
     assert r["chunks"] > 0 and r["swap_latency_ms_max"] < 30_000

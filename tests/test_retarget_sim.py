@@ -1,10 +1,9 @@
-"""Retargeted hand targets driven through the sim's Physics (slow: builds the full model)."""
+"""Retargeted hand targets driven through the sim's Physics."""
 
 from __future__ import annotations
 
 import mujoco
 import numpy as np
-import pytest
 
 from common import robot
 from services.retarget.bench import run_bench
@@ -12,7 +11,6 @@ from services.retarget.dexpilot import HandRetargeter
 from services.retarget.keypoints import named_poses, pinch_keypoints
 
 
-@pytest.mark.slow
 def test_pinch_closes_in_physics() -> None:
     from services.sim.model import ModelConfig
     from services.sim.physics import Physics, PhysicsConfig
@@ -35,7 +33,6 @@ def test_pinch_closes_in_physics() -> None:
         assert gap < 0.01, f"{side} thumb-index gap {gap * 1e3:.1f} mm"
 
 
-@pytest.mark.slow
 def test_bench_runs() -> None:
     out = run_bench(frames=5, hold=25)
     assert out["pinch_gap_mm"] <= 10 and out["solves"] == 2 * 8 * 30

@@ -174,7 +174,9 @@ def test_with_seeds_the_sim_runs_them_in_turn_and_holds_after_the_last() -> None
 
 
 def test_sim_and_a_controller_in_lockstep_as_processes(procs, rendezvous) -> None:
-    """`htd up sim-lockstep`: the floating-base robot steps in lockstep with `hold`."""
+    """`htd up sim-lockstep`: the floating-base robot steps in lockstep with `hold`.
+    Kept in the default suite (~8 s): the only test of the sim's lockstep timing across
+    processes there (test_wire_doc runs the same profile for the docs' example)."""
     sup = subprocess.Popen(
         htd_cmd("up", "sim-lockstep", "--set", f"bus.rendezvous={rendezvous}"), cwd=ROOT
     )

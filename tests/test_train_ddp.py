@@ -15,6 +15,7 @@ from tests.conftest import ROOT, free_port
 from training.synthetic import tiny_model, write_synthetic_dataset
 
 
+@pytest.mark.slow  # ~10 s: two torchrun processes each import torch and train
 def test_two_process_ddp_ranks_agree(tmp_path: Path) -> None:
     data = tmp_path / "episodes"
     write_synthetic_dataset(data, episodes=3, seconds=2.0, camera_hw=(36, 48))
