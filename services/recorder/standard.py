@@ -11,7 +11,7 @@ sequence as the bus message it copies. The protobuf `timestamp` is the sim stamp
 | camera/<name>             | /foxglove/camera/<name>       | foxglove.RawImage    | images |
 | state/joints              | /foxglove/joint_states        | foxglove.JointStates | state  |
 | state/base                | /foxglove/base_pose           | foxglove.PoseInFrame | state  |
-| sense/hand_force/<side>   | /foxglove/hand_force/<side>   | foxglove.JointStates | state  |
+| sense/hand_force/<side>   | /foxglove/sense/hand_force/<side>   | foxglove.JointStates | state  |
 | episode                   | /foxglove/episode             | foxglove.Log         | state  |
 """
 
