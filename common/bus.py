@@ -291,11 +291,22 @@ def _is_shm(payload: zenoh.ZBytes) -> bool:
 
 
 class RawSubscriber:
-    """Raw buffers on a key expression (for echo, hz and the recorder)."""
+    """Raw buffers on a key expression through a zenoh FIFO (for echo, hz and the recorder).
 
-    def __init__(self, session: zenoh.Session, robot: str, key_expr: str, depth: int) -> None:
+    `remote_only`: only buffers from *other* sessions (zenoh's `allowed_origin=REMOTE`). The
+    recorder needs it: a FIFO blocks the sender when full, and if the process's own puts
+    (its status) landed in it, a full FIFO would block the very thread that drains it
+    (measured as a hang after a clock burst)."""
+
+    def __init__(
+        self, session: zenoh.Session, robot: str, key_expr: str, depth: int,
+        remote_only: bool = False,
+    ) -> None:  # fmt: skip
         self.prefix = f"htd/{robot}/"
-        self._sub = session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(depth))
+        origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
+        self._sub = session.declare_subscriber(
+            key_expr, zenoh.handlers.FifoChannel(depth), allowed_origin=origin
+        )
 
     def try_recv(self) -> tuple[str, bytes] | None:
         sample = self._sub.try_recv()
@@ -338,9 +349,11 @@ class ZenohBus:
         key = key_of(self.cfg.robot, topic)
         return Subscriber(key, topic, ZenohSource(self.session, key, mode, depth), mode)
 
-    def raw_subscriber(self, key_expr: str | None = None, depth: int = 4096) -> RawSubscriber:
+    def raw_subscriber(
+        self, key_expr: str | None = None, depth: int = 4096, remote_only: bool = False
+    ) -> RawSubscriber:
         expr = key_expr or f"htd/{self.cfg.robot}/**"
-        return RawSubscriber(self.session, self.cfg.robot, expr, depth)
+        return RawSubscriber(self.session, self.cfg.robot, expr, depth, remote_only)
 
     # -- presence -------------------------------------------------------------------------
 

@@ -90,7 +90,11 @@ class MemBus:
         self._subs.append((key, q))
         return Subscriber(key, topic, q, mode)
 
-    def raw_subscriber(self, key_expr: str | None = None, depth: int = 4096) -> RawSubscriber:
+    def raw_subscriber(
+        self, key_expr: str | None = None, depth: int = 4096, remote_only: bool = False
+    ) -> RawSubscriber:
+        """`remote_only` has no meaning in one process (there is no other session): the
+        in-process bus delivers everything, and its queues never block a sender."""
         q = _Queue(depth)
         self._subs.append((key_expr or f"htd/{self.cfg.robot}/**", q))
         return _RawQueue(f"htd/{self.cfg.robot}/", q)

@@ -44,7 +44,11 @@ MODULES: dict[str, tuple[str, str, bool]] = {
     "train": ("training.cli", "train a policy preset, or: synth, export-lerobot, lbc", False),
     "results": ("htd.results", "collect, train every preset, evaluate, write the table", True),
     "harness": ("services.teleop.harness", "scripted operator, whole chain in 1 process", False),
-    "synthetic": ("services.viewer.synthetic", "publish synthetic traffic (viewer tests)", True),
+    "synthetic": (
+        "services.viewer.synthetic_bus",
+        "publish synthetic traffic (viewer tests)",
+        True,
+    ),
 }
 
 

@@ -306,7 +306,7 @@ def data_summary(rec: Path) -> dict[str, Any]:
     shutdown) and files that cannot be read."""
     judged = judged_episodes(rec)
     done = [record for record, complete in judged if complete]
-    # files that carry no sim stamps (e.g. training.synthetic's) add no time
+    # files that carry no sim stamps (e.g. training.synthetic_episodes's) add no time
     seconds = sum(int(e.get("stop_sim_ns", 0)) - int(e.get("start_sim_ns", 0)) for e in done) / 1e9
     return {"episodes": len(done), "successes": sum(e.get("success") == "true" for e in done),
             "sim_seconds": round(seconds, 1),

@@ -116,7 +116,7 @@ def write_mcap(path: Path, ticks: int) -> None:
     from mcap.writer import Writer
 
     from common.mcap_format import MESSAGE_ENCODING, SCHEMA_ENCODING, schema_bytes
-    from services.viewer.synthetic import encoded
+    from services.viewer.synthetic_bus import encoded
 
     with open(path, "wb") as f:
         w = Writer(f)

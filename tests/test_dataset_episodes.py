@@ -29,7 +29,7 @@ from training.episodes import (
 )
 from training.models import preset
 from training.processor import build_observation
-from training.synthetic import EpisodeWriter, write_synthetic_episode
+from training.synthetic_episodes import EpisodeWriter, write_synthetic_episode
 from training.train import wanted
 
 MS = 1_000_000

@@ -15,7 +15,7 @@ from tests.helpers import SESSION, dataset_cfg, session_file
 from training.episodes import load_episode, load_file_episodes
 from training.lerobot_export import DATA_FILE, EPISODES_FILE, export_lerobot
 from training.models import preset
-from training.synthetic import write_synthetic_dataset
+from training.synthetic_episodes import write_synthetic_dataset
 
 CFG = dataset_cfg()
 

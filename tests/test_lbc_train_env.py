@@ -15,7 +15,7 @@ from common.commands import HIGH, LOW, Command
 from services.lbc.backend import Proprio
 from services.lbc.rl import ObsBuilder
 from training.lbc.arm_motion import ArmConfig, ArmMotion, load_arm_clips
-from training.lbc.commands import CommandCurriculum, CurriculumConfig
+from training.lbc.curriculum import CommandCurriculum, CurriculumConfig
 from training.lbc.env import EnvConfig, LBCEnv, build_training_model
 from training.lbc.randomization import RandomizationConfig
 from training.lbc.student import OBS_DIM, expected_spec
@@ -148,7 +148,7 @@ def test_arm_motion_is_smooth_and_within_limits(model) -> None:  # type: ignore[
 
 
 def test_arm_replay_from_mcap(tmp_path: Path, model) -> None:  # type: ignore[no-untyped-def]
-    from training.synthetic import EpisodeWriter
+    from training.synthetic_episodes import EpisodeWriter
 
     q = np.zeros((50, robot.N_JOINTS))
     q[:, robot.UPPER] = np.linspace(0, 0.5, 50)[:, None]

@@ -13,11 +13,11 @@ import torch
 from common.bus import BusConfig, ZenohBus
 from services.policy.bench import Sim
 from services.policy.cli import policy_load_main, request_path
+from services.policy.random_checkpoint import random_checkpoint
 from services.policy.service import PolicyConfig, PolicyService
-from services.policy.synthetic import random_checkpoint
 from tests.conftest import wait_for
 from training.models import preset
-from training.synthetic import tiny_model
+from training.synthetic_episodes import tiny_model
 
 torch.set_num_threads(1)
 

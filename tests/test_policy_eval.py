@@ -20,10 +20,10 @@ from htd.eval import (
     summarize,
     table,
 )
-from services.policy.synthetic import random_checkpoint
+from services.policy.random_checkpoint import random_checkpoint
 from training.episodes import read_metadata
 from training.models import preset
-from training.synthetic import tiny_model
+from training.synthetic_episodes import tiny_model
 
 torch.set_num_threads(1)
 

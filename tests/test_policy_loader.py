@@ -22,9 +22,9 @@ from services.policy.loader import (
     newest_checkpoint,
     read_checkpoint,
 )
-from services.policy.synthetic import observation_messages, random_checkpoint
+from services.policy.random_checkpoint import observation_messages, random_checkpoint
 from training.models import preset
-from training.synthetic import tiny_model
+from training.synthetic_episodes import tiny_model
 
 torch.set_num_threads(1)
 CFG = preset("htd", **tiny_model())

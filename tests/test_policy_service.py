@@ -18,11 +18,11 @@ from common.config import ConfigError
 from common.membus import MemBus
 from common.service import Tick
 from common.wire import Message, text
+from services.policy.random_checkpoint import observation_messages, random_checkpoint
 from services.policy.service import PolicyConfig, PolicyService
-from services.policy.synthetic import observation_messages, random_checkpoint
 from training.models import preset
 from training.processor import step_to_commands
-from training.synthetic import tiny_model
+from training.synthetic_episodes import tiny_model
 
 torch.set_num_threads(1)
 CFG = preset("htd", **tiny_model())
@@ -252,7 +252,7 @@ def test_the_service_chunk_equals_the_model_on_the_dataset_sample(tmp_path: Path
     from training.episodes import load_episode
     from training.models import Actor, load_checkpoint
     from training.processor import unnormalize_actions
-    from training.synthetic import write_synthetic_dataset
+    from training.synthetic_episodes import write_synthetic_dataset
     from training.train import train
 
     data = tmp_path / "data"

@@ -15,7 +15,7 @@ from htd import results
 from htd.cli import parse_args
 from htd.collect import build_profile
 from htd.eval import summarize
-from training.synthetic import EpisodeWriter
+from training.synthetic_episodes import EpisodeWriter
 
 
 def _results(argv: list[str]) -> int:

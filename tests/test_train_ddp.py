@@ -12,7 +12,7 @@ import pytest
 from safetensors.torch import load_file
 
 from tests.conftest import ROOT, free_port
-from training.synthetic import tiny_model, write_synthetic_dataset
+from training.synthetic_episodes import tiny_model, write_synthetic_dataset
 
 
 @pytest.mark.slow  # ~10 s: two torchrun processes each import torch and train

@@ -18,7 +18,7 @@ from training.config import TrainConfig
 from training.dataset import ChunkDataset
 from training.episodes import Episode, load_episode
 from training.models import load_checkpoint
-from training.synthetic import tiny_model, write_synthetic_dataset, write_synthetic_episode
+from training.synthetic_episodes import tiny_model, write_synthetic_dataset, write_synthetic_episode
 from training.train import load_episodes, lr_factor, provenance, train, wanted
 
 

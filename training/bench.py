@@ -73,7 +73,7 @@ def bench_training(preset_name: str, data: Path, out: Path) -> dict[str, float]:
 
 def run() -> dict[str, Any]:
     from training.models.bench import bench_inference
-    from training.synthetic import write_synthetic_dataset
+    from training.synthetic_episodes import write_synthetic_dataset
 
     t0 = time.perf_counter()
     results = []

@@ -93,7 +93,7 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _synth(a: argparse.Namespace) -> int:
-    from training.synthetic import write_synthetic_dataset
+    from training.synthetic_episodes import write_synthetic_dataset
 
     files = write_synthetic_dataset(a.out, a.episodes, a.seconds, camera_hw=tuple(a.camera_hw))
     print(f"wrote {len(files)} episodes to {a.out}")

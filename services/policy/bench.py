@@ -39,7 +39,7 @@ from common.clock import RateClock, Schedule
 from common.net import free_port
 from common.wire import text
 
-from .synthetic import observation_messages, random_checkpoint
+from .random_checkpoint import observation_messages, random_checkpoint
 
 STATE_TOPICS = (m.JOINTS, m.BASE, m.TACTILE_LEFT, m.TACTILE_RIGHT, m.HAND_FORCE_LEFT,
                 m.HAND_FORCE_RIGHT)  # fmt: skip
@@ -47,7 +47,7 @@ STATE_TOPICS = (m.JOINTS, m.BASE, m.TACTILE_LEFT, m.TACTILE_RIGHT, m.HAND_FORCE_
 
 def make_checkpoints(folder: Path, preset_name: str, tiny: bool) -> dict[str, Path]:
     from training.models import preset
-    from training.synthetic import tiny_model
+    from training.synthetic_episodes import tiny_model
 
     cfg = preset(preset_name, **(tiny_model() if tiny else {}))
     a = random_checkpoint(folder / "a", cfg, seed=0, step=100)

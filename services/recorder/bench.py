@@ -93,13 +93,13 @@ def publish_load(bus_cfg: BusConfig, duration: float, h: int = 120, w: int = 160
 
 def run(duration: float, out: Path) -> dict[str, Any]:
     from .recorder import Recorder
-    from .service import RecorderConfig, RemoteRawInput, drain
+    from .service import RecorderConfig, drain
 
     bus_cfg = BusConfig(rendezvous=f"tcp/127.0.0.1:{free_port()}")
     cfg = RecorderConfig(bus=bus_cfg, out_dir=str(out))
     rec = Recorder(cfg)
     with ZenohBus(bus_cfg) as bus:
-        sub = RemoteRawInput(bus, cfg.key_expr(), cfg.depth)
+        sub = bus.raw_subscriber(cfg.key_expr(), cfg.depth, remote_only=True)
         bus.declare_token(TOKEN)
         argv = [sys.executable, "-m", "services.recorder.bench", bus_cfg.rendezvous, str(duration)]
         pub = subprocess.Popen(argv, stdout=subprocess.PIPE)

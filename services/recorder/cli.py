@@ -16,7 +16,7 @@ from common.cli import bus_config
 from common.config import ConfigError
 
 from .recorder import Recorder
-from .service import RecorderConfig, RemoteRawInput, drain
+from .service import RecorderConfig, drain
 from .writer import Compression
 
 TOKEN = "record"  # liveliness token of `htd record`: htd/<robot>/svc/record
@@ -61,7 +61,7 @@ def record_main(
     t_end = time.monotonic() + duration if duration else float("inf")
     rec = Recorder(cfg)
     with ZenohBus(bus_cfg) as bus:
-        sub = RemoteRawInput(bus, cfg.key_expr(), cfg.depth)
+        sub = bus.raw_subscriber(cfg.key_expr(), cfg.depth, remote_only=True)
         bus.declare_token(TOKEN)  # `htd ps` shows it alive; declared after the subscriber
         print(f"recording {cfg.key_expr()} into {out_dir}/ (split by {split})", flush=True)
         live = _Live(rec)

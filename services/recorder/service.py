@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
-from typing import Any, Literal, Protocol
+from typing import Literal, Protocol
 
 import zenoh
 
@@ -74,28 +74,6 @@ class RawSource(Protocol):
     def try_recv(self) -> tuple[str, bytes] | None: ...
 
 
-class RemoteRawInput:
-    """Raw buffers on a key expression through a zenoh FIFO, like `bus.raw_subscriber`,
-    but only from *other* sessions (`allowed_origin=REMOTE`). A FIFO blocks the sender
-    when full; if this process's own puts (its status) landed in it, a full FIFO would
-    block the very thread that drains it — measured here as a hang after a clock burst."""
-
-    def __init__(self, bus: Any, key_expr: str, depth: int) -> None:
-        self.prefix = f"htd/{bus.cfg.robot}/"
-        self._sub = bus.session.declare_subscriber(
-            key_expr, zenoh.handlers.FifoChannel(depth), allowed_origin=zenoh.Locality.REMOTE
-        )
-
-    def try_recv(self) -> tuple[str, bytes] | None:
-        sample = self._sub.try_recv()
-        if sample is None:
-            return None
-        return str(sample.key_expr).removeprefix(self.prefix), sample.payload.to_bytes()
-
-    def close(self) -> None:
-        self._sub.undeclare()
-
-
 def drain(sub: RawSource, recorder: Recorder, budget_s: float = 0.05) -> int:
     """Feed everything waiting in the FIFO (for up to about `budget_s` [s]); return how
     many. The receive wall time is taken here, as each buffer leaves the FIFO."""
@@ -118,7 +96,7 @@ class RecorderService(Service[RecorderConfig]):
 
     def setup(self) -> None:
         self.recorder = Recorder(self.cfg)
-        self.sub = RemoteRawInput(self.bus, self.cfg.key_expr(), self.cfg.depth)
+        self.sub = self.bus.raw_subscriber(self.cfg.key_expr(), self.cfg.depth, remote_only=True)
 
     def loop(self, max_ticks: int | None) -> None:
         rec = self.recorder

@@ -44,7 +44,7 @@ from common.g1.rates import CONTROL_DT, PHYSICS_PER_CONTROL
 
 from . import rewards
 from .arm_motion import ArmConfig, ArmMotion, load_arm_clips
-from .commands import CommandCurriculum, CurriculumConfig
+from .curriculum import CommandCurriculum, CurriculumConfig
 from .physics import PHYSICS, BatchPhysics, Layout, make_physics, resolve_threads
 from .randomization import RandomizationConfig, Randomizer
 
