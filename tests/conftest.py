@@ -6,7 +6,6 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
-import socket  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -15,13 +14,9 @@ from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
 
+from common.net import free_port as free_port  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.fixture

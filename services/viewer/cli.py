@@ -23,10 +23,11 @@ import rerun as rr
 from common.bus import BusConfig, ZenohBus
 from common.cli import bus_config
 from common.config import ConfigError
+from common.net import free_port
 
 from .blueprint import default_blueprint
 from .bridge import Bridge, BridgeConfig
-from .process import RerunProcess, free_port, serve_args, spawn_args
+from .process import RerunProcess, serve_args, spawn_args
 from .robot import RobotVisual
 from .source import LiveSource, mcap_messages
 
