@@ -178,6 +178,31 @@ def test_the_background_loader_checks_against_the_running_spec(good: Path, tmp_p
         loader.close()
 
 
+@pytest.mark.parametrize("kind", ["self-loop", "loop-pair"])
+def test_a_symlink_loop_is_refused_and_the_loader_keeps_working(
+    good: Path, tmp_path: Path, kind: str
+) -> None:
+    """#20: a checkpoint path that is a directory symlinked to itself raised outside the
+    loader's `try`, killed its thread, and every later load got no answer."""
+    loop = tmp_path / "loop"
+    if kind == "self-loop":
+        loop.symlink_to(loop)
+    else:
+        (tmp_path / "other").symlink_to(loop)
+        loop.symlink_to(tmp_path / "other")
+    loader = BackgroundLoader(30.0, lambda: observation_messages((48, 64)))
+    loader.start()
+    try:
+        loader.submit(str(loop))
+        r = _wait(loader)
+        assert r.policy is None and "symlink loop" in r.reason.lower(), r.reason
+        loader.submit(str(good))
+        r = _wait(loader)
+        assert r.policy is not None and r.reason == ""
+    finally:
+        loader.close()
+
+
 def test_the_dry_run_waits_for_an_observation_then_gives_up(good: Path) -> None:
     loader = BackgroundLoader(30.0, lambda: None, dry_run_timeout_s=0.2)
     r = loader.load(str(good))

@@ -100,11 +100,15 @@ class Policy:
 
 
 def resolve(path: str | Path) -> Path:
-    """A checkpoint folder; a training run folder means its `latest`."""
+    """A checkpoint folder; a training run folder means its `latest`. A path that cannot be
+    resolved (a symlink loop) is `Refused`."""
     p = Path(path).expanduser()
-    if not (p / CONFIG_FILE).exists() and (p / "latest").exists():
-        p = p / "latest"
-    return p.resolve()
+    try:
+        if not (p / CONFIG_FILE).exists() and (p / "latest").exists():
+            p = p / "latest"
+        return p.resolve()
+    except (OSError, RuntimeError) as e:  # RuntimeError: "Symlink loop from ..." (3.11)
+        raise Refused(f"cannot resolve {path}: {e}") from e
 
 
 def _jsonable(x: Any) -> Any:
@@ -319,7 +323,13 @@ class BackgroundLoader:
                 self.busy.set()
             if path is None:
                 return
-            self.results.put(self.load(path))
+            t0 = time.monotonic()
+            try:
+                result = self.load(path)
+            except Exception as e:  # load refuses what it can; nothing may end this thread
+                log.exception("checkpoint %s: unexpected error", path)
+                result = refused_result(path, f"{type(e).__name__}: {str(e)[:200]}", t0)
+            self.results.put(result)
             if self.requests.empty():
                 self.busy.clear()
 
@@ -335,7 +345,11 @@ class BackgroundLoader:
     def load(self, path: str) -> LoadResult:
         """Steps 1-6 for one path (in the calling thread)."""
         t0 = time.monotonic()
-        key = watch_key(resolve(path))
+        try:
+            key = watch_key(resolve(path))
+        except Refused as e:
+            log.warning("checkpoint %s refused: %s", path, e)
+            return refused_result(path, str(e), t0)
         if key:
             self.seen.add(key)
         with self._spare_lock:
@@ -393,7 +407,7 @@ def watch_key(path: Path) -> tuple[str, int, int] | None:
     try:
         d = resolve(path)
         st = (d / WEIGHTS_FILE).stat()
-    except OSError:
+    except (OSError, Refused):
         return None
     return str(d), st.st_mtime_ns, st.st_size
 
@@ -403,7 +417,10 @@ def newest_checkpoint(folder: Path) -> Path | None:
     folder), else the most recently modified sub-folder holding a checkpoint. Hidden folders
     (the trainer's staging folders) are skipped."""
     if (folder / CONFIG_FILE).is_file() or (folder / "latest").exists():
-        return resolve(folder)
+        try:
+            return resolve(folder)
+        except Refused:  # e.g. `latest` is a symlink loop: nothing to load yet
+            return None
     try:
         subs = [p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")]
     except OSError:
