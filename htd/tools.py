@@ -80,7 +80,7 @@ def silence_timeout(timeout: float | None, duration: float | None) -> float:
 
 
 def _silent(cmd: str, key: str, waited: float) -> None:
-    print(f"htd {cmd}: nothing published on {key} in {waited:.1f} s (is its publisher up, on "
+    print(f"htd {cmd}: nothing published on {key} in {waited:.3g} s (is its publisher up, on "
           "this bus? `htd ps`, --bus rendezvous=...)", file=sys.stderr)  # fmt: skip
 
 

@@ -45,3 +45,22 @@ def test_patch_grid_is_row_major(enc):
         grid = x[:, g.index].view(1, g.n, g.rows, g.cols)
         first = int(g.index[0, 0])
         assert grid[0, 0, 0, 1] == first + 1 and grid[0, 0, 1, 0] == first + g.cols
+
+
+def test_per_patch_branches_equal_the_grouped_convolution() -> None:
+    """The fast path (one ungrouped conv per patch on slices of the grouped weights) gives
+    the grouped convolution's outputs and weight gradients."""
+    torch.manual_seed(1)
+    enc = TactileEncoder(latent_dim=8, channels=4, pool=2)
+    fast = [g for g in enc.groups if g.per_patch]
+    assert fast, "no group takes the per-patch path"
+    x = torch.rand(5, N_TAXELS)
+    for g in fast:
+        patches = x[:, g.index].view(5, g.n, g.rows, g.cols)
+        ref = g.cnn(patches)
+        grads_ref = torch.autograd.grad(ref.square().sum(), list(g.cnn.parameters()))
+        out = g._branches(patches)
+        grads = torch.autograd.grad(out.square().sum(), list(g.cnn.parameters()))
+        torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
+        for a, b in zip(grads, grads_ref, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)

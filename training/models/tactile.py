@@ -4,7 +4,11 @@ One hand's 1062 taxels -> 6 region embeddings (pinky, ring, middle, index, thumb
 Every patch of common.robot.TACTILE_PATCHES is reshaped to its row-major grid and runs
 through its own small CNN: one conv layer for small patches (3x3 tips), two for the large
 ones. Patches of the same grid shape are batched as one grouped convolution (groups = one
-per patch), which keeps their weights separate and their outputs independent. Each patch
+per patch), which keeps their weights separate and their outputs independent; for the
+two-layer groups the forward pass runs each patch's branch as its own ungrouped
+convolution on slices of the same weights (`per_patch`): the same numbers, ~3x faster on
+CPU than a grouped convolution at these sizes (training/bench notes in docs/training.md).
+Each patch
 is pooled to pool x pool, the patches of a region are flattened and concatenated, and a
 per-region MLP maps them to a latent_dim embedding. Both hands share the encoder.
 """
@@ -15,6 +19,7 @@ from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
+from torch.nn import functional as F
 
 from common.robot import N_TAXELS, TACTILE_PATCHES, TACTILE_REGIONS, Patch
 
@@ -42,11 +47,28 @@ class PatchGroup(nn.Module):
         if rows * cols > SMALL_PATCH:
             layers += [nn.Conv2d(c, c, 3, padding=1, groups=n), nn.GELU()]
         self.cnn = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(pool))
+        # grouped convolutions are slow on CPU (oneDNN); one branch at a time is not
+        self.per_patch = n > 1 and rows * cols > SMALL_PATCH
 
     def forward(self, x: Tensor) -> Tensor:
         N = x.shape[0]
         g = x[:, self.index].view(N, self.n, self.rows, self.cols)  # (N, n, rows, cols)
-        return self.cnn(g).view(N, self.n, self.out_dim)  # (N, n, C*pool*pool)
+        y = self._branches(g) if self.per_patch else self.cnn(g)  # (N, n*C, pool, pool)
+        return y.view(N, self.n, self.out_dim)  # (N, n, C*pool*pool)
+
+    def _branches(self, g: Tensor) -> Tensor:
+        """self.cnn(g), one patch's branch at a time: patch k's output channels of each
+        grouped conv are its weight rows [k*C, (k+1)*C)."""
+        convs = [m for m in self.cnn if isinstance(m, nn.Conv2d)]
+        outs = []
+        for k in range(self.n):
+            h = g[:, k : k + 1]  # (N, 1, rows, cols)
+            for conv in convs:
+                c = conv.out_channels // self.n
+                w, b = conv.weight[k * c : (k + 1) * c], conv.bias[k * c : (k + 1) * c]
+                h = F.gelu(F.conv2d(h, w, b, padding=1))  # (N, C, rows, cols)
+            outs.append(self.cnn[-1](h))  # (N, C, pool, pool)
+        return torch.cat(outs, dim=1)
 
 
 class TactileEncoder(nn.Module):
