@@ -337,6 +337,7 @@ def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]
     rows = []
     seeds = eval_seeds(args.eval_episodes)
     want = set(seeds)
+    evaluated: dict[str, list[dict[str, Any]]] = {}
     for p in presets:
         path = out / "eval" / f"{p}.json"
         paper = PAPER_INSERT_T.get(p, "–")
@@ -350,6 +351,7 @@ def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]
             rows.append(f"| {LABELS.get(p, p)} (`{p}`) | – | – | {paper} | – | – |")
             continue
         s = summarize(raw["task"], raw["checkpoint"], list(by_seed.values()))
+        evaluated[p] = list(by_seed.values())
         step, now = raw.get("step"), run_step(out / "runs" / p)
         rows.append(
             f"| {LABELS.get(p, p)} (`{p}`) | {s['success_rate']:.2f}"
@@ -389,12 +391,46 @@ def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]
         "|---|---|---|---|---|---|",
         *rows,
         "",
+        *significance_lines(evaluated),
         "Commands run (from `state.json`):",
         "",
         *[f"    {r['cmd']}" for runs in state.data.values() for r in runs],
         "",
     ]
     return "\n".join(lines)
+
+
+#: (A, B) pairs the paper argues about; "better_act": the ACT model with more successes
+COMPARISONS = (("htd", "better_act"), ("htd", "htd_dream_raw"), ("htd", "htd_no_td"),
+               ("htd_no_td", "htd_no_touch_td"))  # fmt: skip
+
+
+def significance_lines(evaluated: dict[str, list[dict[str, Any]]]) -> list[str]:
+    """The comparisons table (`htd.significance`) for the pairs of COMPARISONS whose two
+    models were both evaluated; nothing if none was."""
+    from htd import significance as sig
+
+    acts = [p for p in ("act", "act_touch") if p in evaluated]
+    best = sig.better(acts, evaluated) if acts else None
+    rows = []
+    for a, b in COMPARISONS:
+        b = best if b == "better_act" else b
+        if b is None or a not in evaluated or b not in evaluated:
+            continue
+        rows.append(sig.row(sig.compare(a, evaluated[a], b, evaluated[b])))
+    if not rows:
+        return []
+    return [
+        "Differences on the same seeds (`htd/significance.py`: Fisher's exact test on the "
+        "successes; the task score's mean difference with a paired bootstrap 95 % interval "
+        f"over seeds, {sig.BOOTSTRAP} resamples)"
+        + (f"; the better ACT model is `{best}`" if best else "")
+        + ":",
+        "",
+        sig.HEADER,
+        *rows,
+        "",
+    ]
 
 
 def _in_parallel(jobs: int, calls: list[tuple[Any, tuple[Any, ...]]]) -> None:
