@@ -413,8 +413,8 @@ def significance_lines(evaluated: dict[str, list[dict[str, Any]]]) -> list[str]:
     acts = [p for p in ("act", "act_touch") if p in evaluated]
     best = sig.better(acts, evaluated) if acts else None
     rows = []
-    for a, b in COMPARISONS:
-        b = best if b == "better_act" else b
+    for a, named in COMPARISONS:
+        b = best if named == "better_act" else named
         if b is None or a not in evaluated or b not in evaluated:
             continue
         rows.append(sig.row(sig.compare(a, evaluated[a], b, evaluated[b])))

@@ -64,8 +64,9 @@ class PatchGroup(nn.Module):
         for k in range(self.n):
             h = g[:, k : k + 1]  # (N, 1, rows, cols)
             for conv in convs:
-                c = conv.out_channels // self.n
-                w, b = conv.weight[k * c : (k + 1) * c], conv.bias[k * c : (k + 1) * c]
+                c, bias = conv.out_channels // self.n, conv.bias
+                assert bias is not None  # built with bias=True above
+                w, b = conv.weight[k * c : (k + 1) * c], bias[k * c : (k + 1) * c]
                 h = F.gelu(F.conv2d(h, w, b, padding=1))  # (N, C, rows, cols)
             outs.append(self.cnn[-1](h))  # (N, C, pool, pool)
         return torch.cat(outs, dim=1)
