@@ -45,8 +45,12 @@ def fisher(success_a: int, n_a: int, success_b: int, n_b: int) -> tuple[float, f
     return greater, two
 
 
-def paired_bootstrap(diffs: Sequence[float] | np.ndarray, n: int = BOOTSTRAP, seed: int = BOOTSTRAP_SEED,
-                     level: float = 0.95) -> tuple[float, float]:  # fmt: skip
+def paired_bootstrap(
+    diffs: Sequence[float] | np.ndarray,
+    n: int = BOOTSTRAP,
+    seed: int = BOOTSTRAP_SEED,
+    level: float = 0.95,
+) -> tuple[float, float]:
     """Percentile interval of the mean of `diffs` (one per seed) under resampling of seeds."""
     d = np.asarray(diffs, dtype=float)
     if d.size == 0:
