@@ -12,11 +12,16 @@ evaluation per seed):
    complete episode has, in one run;
 2. train: `htd train --preset P` for every preset on the successful episodes, resumed
    from OUT/runs/P/latest until it reaches `--steps`;
-3. eval: `htd eval` of each OUT/runs/P/latest on the same held-out seeds (evaluation
+3. select (with `--select K`): every K-th of the run's checkpoints (training keeps one
+   each `--steps`/K steps) is evaluated closed loop on `--select-episodes` validation
+   seeds (from VAL_SEED0, disjoint from the test seeds), OUT/select/P/step_N.json each;
+   the best by validation success (ties: the higher mean score, then the later step)
+   becomes OUT/runs/P/selected, the same rule for every preset;
+4. eval: `htd eval` of each OUT/runs/P/selected (else latest) on the same held-out seeds (evaluation
    seeds are disjoint from collection seeds), one OUT/eval/P.json each. Seeds already in
    P.json are not run again and new ones are merged in; a P.json made at another training
    step, task or `--eval-set` is moved aside (P.step_N.json, P.other.json) first;
-4. report: the table (success rate, score ± SEM, the paper's real-robot success next to
+5. report: the table (success rate, score ± SEM, the paper's real-robot success next to
    it) with the commands, data size, steps and wall times, written to `--doc`.
 
 Wall times and commands are kept in OUT/state.json.
@@ -146,12 +151,70 @@ def _as_record(events: dict[str, Any]) -> dict[str, str]:
     return {k: str(v).lower() if isinstance(v, bool) else str(v) for k, v in events.items()}
 
 
-def run_step(run: Path) -> int:
-    """The step of run/latest (0 if there is none)."""
-    latest = run / "latest"
+def run_step(run: Path, link: str = "latest") -> int:
+    """The step of run/latest (or run/`link`; 0 if there is none)."""
+    latest = run / link
     if not latest.exists():
         return 0
     return int(latest.resolve().name.removeprefix("step_"))
+
+
+def eval_link(run: Path) -> str:
+    """What the eval stage evaluates: `selected` when the select stage chose one."""
+    return "selected" if (run / "selected").exists() else "latest"
+
+
+STAGES = ("collect", "train", "select", "eval", "report")
+
+#: validation seeds of the select stage: evaluation seeds (>= EVAL_SEED0), never test seeds
+VAL_SEED0 = 1_500_000
+
+
+def select_steps(steps: int, k: int) -> list[int]:
+    """The checkpoint steps the select stage compares: every steps/k, the last included."""
+    every = max(1, steps // k)
+    return sorted({*range(every, steps + 1, every), steps})
+
+
+def best_checkpoint(table: dict[int, dict[str, Any]]) -> int:
+    """The step with the best validation success (ties: higher mean score, then later)."""
+    return max(table, key=lambda st: (table[st]["success_rate"], table[st]["score_mean"], st))
+
+
+def select(args: argparse.Namespace, out: Path, state: State, preset: str) -> None:
+    """Evaluate the checkpoints of `select_steps` that exist and have no validation file yet
+    on the validation seeds, then point runs/P/selected at the best (`best_checkpoint`);
+    OUT/select/P.json keeps the table."""
+    run = out / "runs" / preset
+    folder = out / "select" / preset
+    folder.mkdir(parents=True, exist_ok=True)
+    seeds = list(range(VAL_SEED0, VAL_SEED0 + args.select_episodes))
+    table: dict[int, dict[str, Any]] = {}
+    for step in select_steps(args.steps, args.select):
+        ckpt = run / f"step_{step:07d}"
+        if not ckpt.is_dir():
+            continue
+        dest = folder / f"step_{step:07d}.json"
+        made = {"step": step, "task": args.task, "eval_set": sorted(args.eval_set)}
+        have = _read_eval(dest, made)
+        if have is None or sorted(e["seed"] for e in have["per_episode"]) != seeds:
+            _eval(args, out, state, preset, dest, seeds, [], None, checkpoint=ckpt,
+                  stage=f"select/{preset}")  # fmt: skip
+            have = json.loads(dest.read_text()) | made
+            dest.write_text(json.dumps(have))
+        table[step] = have
+    if not table:
+        return
+    best = best_checkpoint(table)
+    link = run / "selected"
+    tmp = run / ".selected.tmp"
+    tmp.unlink(missing_ok=True)
+    tmp.symlink_to(f"step_{best:07d}")
+    tmp.replace(link)
+    summary = {"preset": preset, "chosen": best, "seeds": seeds, "checkpoints": {
+        str(st): {k: t[k] for k in ("success_rate", "score_mean", "score_sem")}
+        for st, t in sorted(table.items())}}  # fmt: skip
+    (out / "select" / f"{preset}.json").write_text(json.dumps(summary, indent=1))
 
 
 def missing_seeds(done: list[int], demos: int, first: int) -> list[int]:
@@ -192,6 +255,9 @@ def train(args: argparse.Namespace, out: Path, state: State, preset: str) -> Non
     cmd = htd("train", "--preset", preset, "--data", str(out / "recordings"), "--out", str(run),
               "--steps", str(args.steps), "--set", f"episodes={args.train_episodes}",
               *sum((["--set", s] for s in args.train_set), []))  # fmt: skip
+    if args.select:  # a checkpoint at each step the select stage compares, all kept
+        every = select_steps(args.steps, args.select)[0]
+        cmd += ["--set", f"ckpt_every={every}", "--set", "keep_last=0"]
     if run_step(run) > 0:
         cmd += ["--resume", "latest"]
     log = out / "logs" / f"{preset}.train.log" if args.jobs > 1 else None
@@ -212,7 +278,8 @@ def evaluate(
 
     dest = out / "eval" / f"{preset}.json"
     dest.parent.mkdir(parents=True, exist_ok=True)
-    made = {"step": run_step(out / "runs" / preset), "task": args.task,
+    run = out / "runs" / preset
+    made = {"step": run_step(run, eval_link(run)), "task": args.task,
             "eval_set": sorted(args.eval_set)}  # fmt: skip
     have = _read_eval(dest, made)
     done = {e["seed"] for e in have["per_episode"]} if have else set()
@@ -285,12 +352,15 @@ def merge_evals(have: dict[str, Any] | None, new: dict[str, Any]) -> dict[str, A
 
 
 def _eval(args: argparse.Namespace, out: Path, state: State, preset: str, dest: Path,
-          seeds: list[int], bus: list[str], log: Path | None) -> None:  # fmt: skip
-    cmd = htd("eval", "--task", args.task, "--checkpoint", str(out / "runs" / preset / "latest"),
+          seeds: list[int], bus: list[str], log: Path | None, checkpoint: Path | None = None,
+          stage: str | None = None) -> None:  # fmt: skip
+    run = out / "runs" / preset
+    ckpt = checkpoint if checkpoint is not None else run / eval_link(run)
+    cmd = htd("eval", "--task", args.task, "--checkpoint", str(ckpt),
               "--episodes", str(len(seeds)), "--seeds", *map(str, seeds), "--json",
               *bus_args(args),
               *sum((["--set", s] for s in [*args.eval_set, *bus]), []))  # fmt: skip
-    _run(state, f"eval/{preset}", cmd, stdout=dest, log=log)
+    _run(state, stage or f"eval/{preset}", cmd, stdout=dest, log=log)
 
 
 def bus_args(args: argparse.Namespace) -> list[str]:
@@ -352,7 +422,8 @@ def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]
             continue
         s = summarize(raw["task"], raw["checkpoint"], list(by_seed.values()))
         evaluated[p] = list(by_seed.values())
-        step, now = raw.get("step"), run_step(out / "runs" / p)
+        run = out / "runs" / p
+        step, now = raw.get("step"), run_step(run, eval_link(run))
         rows.append(
             f"| {LABELS.get(p, p)} (`{p}`) | {s['success_rate']:.2f}"
             + (f" ({len(by_seed)} of {len(seeds)} seeds)" if len(by_seed) < len(seeds) else "")
@@ -492,13 +563,23 @@ def add_args(ap: argparse.ArgumentParser) -> None:
         help="presets trained at once (each one process; 1 torch thread each "
         "is best on a small CPU: --train-set cpu_threads=1)",
     )
+    ap.add_argument(
+        "--select",
+        type=int,
+        default=0,
+        metavar="K",
+        help="compare K checkpoints per run (every steps/K) on validation seeds and "
+        "evaluate the best (0: evaluate the last)",
+    )
+    ap.add_argument("--select-episodes", type=int, default=10, help="validation seeds")
     ap.add_argument("--doc", default="docs/results.md", help="where the table is written")
-    ap.add_argument("--stages", nargs="+", default=["collect", "train", "eval", "report"],
-                    choices=("collect", "train", "eval", "report"))  # fmt: skip
+    ap.add_argument("--stages", nargs="+", default=list(STAGES), choices=STAGES)
 
 
 def main(args: argparse.Namespace) -> int:
     """`htd results`: the stages asked (`--stages`), each resumed where it stopped."""
+    if args.select < 0 or args.select_episodes < 1:
+        raise ConfigError("--select: K >= 0 (0: off); --select-episodes: at least 1")
     for name in ("jobs", "eval_jobs", "eval_episodes"):
         if getattr(args, name) < 1:
             flag = f"--{name.replace('_', '-')}"
@@ -510,6 +591,9 @@ def main(args: argparse.Namespace) -> int:
         collect(args, out, state)
     if "train" in args.stages:
         _in_parallel(args.jobs, [(train, (args, out, state, p)) for p in args.presets])
+    if "select" in args.stages and args.select:
+        for p in args.presets:
+            select(args, out, state, p)
     if "eval" in args.stages:
         slots: queue.Queue[int] = queue.Queue()
         for i in range(args.eval_jobs):

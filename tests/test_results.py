@@ -381,3 +381,72 @@ def test_merging_overlapping_seeds_is_refused() -> None:
     a = summarize("insert_t", "c", [{"seed": 1, "success": True, "score": 1.0}])
     with pytest.raises(ValueError, match=r"seeds \[1\]"):
         results.merge_evals(a, a)
+
+
+def test_select_evaluates_each_kept_checkpoint_on_validation_seeds_and_picks_the_best(
+    tmp_path: Path, monkeypatch: Any
+) -> None:
+    """--select 4 over 80 steps: checkpoints 20/40/60/80 on validation seeds (never the
+    test seeds), the best by validation success becomes `selected`, and the eval stage
+    evaluates that one; a rerun evaluates nothing again."""
+    out = tmp_path / "res"
+    run = out / "runs" / "htd"
+    for st in (20, 40, 60, 80):
+        (run / f"step_{st:07d}").mkdir(parents=True)
+    (run / "latest").symlink_to("step_0000080")
+    wins = {20: 1, 40: 3, 60: 3, 80: 2}  # 40 and 60 tie on success; 40 scores higher
+    calls: list[list[str]] = []
+
+    def run_cmd(state: results.State, stage: str, cmd: list[str], stdout: Path | None = None,
+                log: Path | None = None) -> None:  # fmt: skip
+        args = cmd[3:]
+        calls.append(args)
+        state.add(stage, ["htd", *args], 1.0)
+        if stdout is None:
+            return
+        ckpt = Path(args[args.index("--checkpoint") + 1])
+        seeds = [int(a) for a in args[args.index("--seeds") + 1 : args.index("--json")]]
+        st = int(ckpt.resolve().name.removeprefix("step_"))
+        eps = [{"seed": s, "reason": "done", "success": i < wins[st],
+                "score": (0.9 if st == 40 else 0.8) if i < wins[st] else 0.1,
+                "duration_s": 5.0} for i, s in enumerate(seeds)]  # fmt: skip
+        stdout.write_text(json.dumps(summarize("insert_t", str(ckpt), eps)))
+
+    monkeypatch.setattr(results, "_run", run_cmd)
+    monkeypatch.setattr(results, "data_summary", lambda rec: {
+        "episodes": 5, "successes": 4, "sim_seconds": 60.0})  # fmt: skip
+    argv = ["--out", str(out), "--steps", "80", "--presets", "htd", "--select", "4",
+            "--select-episodes", "4", "--eval-episodes", "2", "--stages", "select", "eval",
+            "report", "--doc", str(tmp_path / "r.md")]  # fmt: skip
+    assert _results(argv) == 0
+    selects = calls[:4]
+    assert [Path(c[c.index("--checkpoint") + 1]).name for c in selects] == [
+        "step_0000020", "step_0000040", "step_0000060", "step_0000080"]  # fmt: skip
+    for c in selects:
+        seeds = c[c.index("--seeds") + 1 : c.index("--json")]
+        assert seeds == [str(results.VAL_SEED0 + i) for i in range(4)]
+    assert (run / "selected").resolve().name == "step_0000040"
+    final = calls[4]
+    assert final[final.index("--checkpoint") + 1].endswith("runs/htd/selected")
+    assert final[final.index("--seeds") + 1] == "1000000"
+    table = json.loads((out / "select" / "htd.json").read_text())
+    assert table["chosen"] == 40 and table["checkpoints"]["40"]["success_rate"] == 0.75
+    assert "| 40 |" in (tmp_path / "r.md").read_text()  # the table's step is the chosen one
+    calls.clear()
+    assert _results(argv) == 0
+    assert calls == []
+
+
+def test_select_training_keeps_a_checkpoint_at_every_compared_step(
+    tmp_path: Path, monkeypatch: Any
+) -> None:
+    calls: list[list[str]] = []
+    monkeypatch.setattr(results, "_run", _fake_run(calls))
+    argv = ["--out", str(tmp_path / "res"), "--steps", "80", "--presets", "htd", "--select",
+            "4", "--stages", "train"]  # fmt: skip
+    assert _results(argv) == 0
+    assert "ckpt_every=20" in calls[0] and "keep_last=0" in calls[0]
+    assert results.select_steps(80, 4) == [20, 40, 60, 80]
+    assert results.select_steps(100, 3) == [33, 66, 99, 100]
+    tie = {"success_rate": 0.5, "score_mean": 0.5}
+    assert results.best_checkpoint({10: tie, 20: tie}) == 20
