@@ -601,7 +601,15 @@ def main(args: argparse.Namespace) -> int:
         _in_parallel(args.eval_jobs,
                      [(evaluate, (args, out, state, p, slots)) for p in args.presets])  # fmt: skip
     if "report" in args.stages:
+        from htd.plots import curves_png
+
+        doc = Path(args.doc)
+        png = curves_png(out, args.presets, doc.parent / "results" / f"{args.task}_curves.png")
         text = report(args, out, state, args.presets)
-        Path(args.doc).write_text(text)
+        if png is not None:
+            rel = png.relative_to(doc.parent)
+            text += ("\nTraining and validation loss, and the validation success of each "
+                     f"compared checkpoint (`--select`):\n\n![curves]({rel})\n")  # fmt: skip
+        doc.write_text(text)
         print(text)
     return 0

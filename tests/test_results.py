@@ -450,3 +450,21 @@ def test_select_training_keeps_a_checkpoint_at_every_compared_step(
     assert results.select_steps(100, 3) == [33, 66, 99, 100]
     tie = {"success_rate": 0.5, "score_mean": 0.5}
     assert results.best_checkpoint({10: tie, 20: tie}) == 20
+
+
+def test_the_report_draws_the_curves_from_the_run_files(tmp_path: Path) -> None:
+    from htd.plots import curves_png, metrics
+
+    run = tmp_path / "res" / "runs" / "htd"
+    run.mkdir(parents=True)
+    rows = [{"step": s, "loss": 1.0 / s} for s in (10, 20, 30)] + [{"step": 20, "val_loss": 0.2}]
+    text = "\n".join(json.dumps(r) for r in rows) + "\n{cut by a kill"
+    (run / "metrics.jsonl").write_text(text + "\n" + json.dumps({"step": 30, "loss": 0.01}))
+    s = metrics(run)
+    assert s["loss"] == {10: 0.1, 20: 0.05, 30: 0.01} and s["val_loss"] == {20: 0.2}
+    sel = tmp_path / "res" / "select"
+    sel.mkdir()
+    (sel / "htd.json").write_text(json.dumps({"checkpoints": {"20": {"success_rate": 0.5}}}))
+    png = curves_png(tmp_path / "res", ["htd", "act"], tmp_path / "doc" / "c.png")
+    assert png is not None and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert curves_png(tmp_path / "res", ["act"], tmp_path / "x.png") is None  # no metrics
