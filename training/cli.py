@@ -4,6 +4,7 @@
     htd train --out RUN --data DIR --resume latest        # continue a run
     htd train synth --out DIR [--episodes 8 --seconds 10]  # episodes at the sim's rates
     htd train export-lerobot --data DIR --out DIR [--preset htd --set model.image_hw=[64,80]]
+    htd train analyze --checkpoint RUN/latest [--json]     # touch dreaming, held out
     htd train lbc --stage teacher --out runs/t ...         # the LBC (training/lbc/cli.py)
 
 Multi-GPU: `torchrun --nproc_per_node N -m htd.cli train --preset htd ...` (same flags).
@@ -20,7 +21,7 @@ from common.config import ConfigError, from_dict, load_toml, merge, parse_overri
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
-    """The `htd train` options, and its subcommands synth, export-lerobot and lbc."""
+    """The `htd train` options, and its subcommands synth, export-lerobot, analyze, lbc."""
     from training.lbc import cli as lbc_cli
 
     p.add_argument(
@@ -48,6 +49,13 @@ def add_args(p: argparse.ArgumentParser) -> None:
     e.add_argument("--task", default="", help="task text (default: each episode's task)")
     e.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     e.set_defaults(func=_export)
+    a = sub.add_parser("analyze", help="touch dreaming on held-out episodes (dreamed vs "
+                       "measured forces, dreamed vs EMA-target tactile latents)")  # fmt: skip
+    a.add_argument("--checkpoint", required=True, help="a checkpoint with dream heads")
+    a.add_argument("--data", help="the run's data folder, if it moved")
+    a.add_argument("--samples", type=int, default=2048, help="held-out samples, spread evenly")
+    a.add_argument("--json", action="store_true")
+    a.set_defaults(func=_analyze)
     lbc = sub.add_parser("lbc", help="train the LBC teacher (PPO) or student (DAgger)",
                          description=lbc_cli.__doc__,
                          formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
@@ -109,4 +117,27 @@ def _export(a: argparse.Namespace) -> int:
     files = episode_files(a.data)
     info = export_lerobot(files, Path(a.out), cfg.model_config(), cfg.rate_hz, a.task)
     print(f"wrote {info['total_episodes']} episodes, {info['total_frames']} frames to {a.out}")
+    return 0
+
+
+def _analyze(a: argparse.Namespace) -> int:
+    import json
+
+    from training.analysis import dream_analysis
+
+    if not (Path(a.checkpoint) / "config.json").exists():
+        raise ConfigError(f"--checkpoint {a.checkpoint}: no checkpoint there (config.json)")
+    if a.data is not None:
+        episode_files(a.data)
+    res = dream_analysis(a.checkpoint, a.data, max_samples=a.samples)
+    if a.json:
+        print(json.dumps(res))
+        return 0
+    print(f"{res['preset']}: {res['samples']} samples of {res['val_episodes']} held-out episodes")
+    for k in ("force_mae", "latent_cosine", "tactile_mae"):
+        if k in res:
+            steps = res[k]
+            picks = sorted({0, len(steps) // 4, len(steps) // 2, len(steps) - 1})
+            shown = ", ".join(f"k={i + 1}: {steps[i]:.4f}" for i in picks)
+            print(f"  {k}: mean {res[k + '_mean']:.4f}; {shown}")
     return 0
