@@ -81,3 +81,31 @@ def _panel(ax: Any, preset: str, s: dict[str, dict[int, float]], val: dict[int, 
         right.set_ylim(-0.05, 1.05)
         right.set_ylabel("validation success")
     ax.legend(loc="upper right", fontsize=7)
+
+
+def dream_png(found: dict[str, dict[str, Any]], dest: Path) -> Path | None:
+    """Per horizon step: the future-force MAE of each dreaming preset (left) and the latent
+    cosine / taxel MAE (right), from `htd train analyze` results. None if there are none."""
+    if not found:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.2))
+    for p, r in found.items():
+        if "force_mae" in r:
+            left.plot(range(1, len(r["force_mae"]) + 1), r["force_mae"], label=p)
+        for k in ("latent_cosine", "tactile_mae"):
+            if k in r:
+                right.plot(range(1, len(r[k]) + 1), r[k], label=f"{p}: {k}")
+    left.set(xlabel="horizon step", ylabel="future force MAE (normalized)")
+    right.set(xlabel="horizon step", ylabel="latent cosine / taxel MAE")
+    for ax in (left, right):
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(dest, dpi=110)
+    plt.close(fig)
+    return dest

@@ -504,6 +504,61 @@ def significance_lines(evaluated: dict[str, list[dict[str, Any]]]) -> list[str]:
     ]
 
 
+DREAMERS = ("htd", "htd_dream_raw")  # the presets the touch-dreaming analysis compares
+
+
+def analyze(
+    args: argparse.Namespace, out: Path, state: State, preset: str
+) -> dict[str, Any] | None:
+    """`htd train analyze` of the evaluated checkpoint of `preset` (cached in
+    OUT/analysis/P.json with its step); None if the preset has no checkpoint yet."""
+    run = out / "runs" / preset
+    step = run_step(run, eval_link(run))
+    if step == 0:
+        return None
+    dest = out / "analysis" / f"{preset}.json"
+    if dest.exists():
+        have = json.loads(dest.read_text())
+        if have.get("step") == step:
+            return dict(have)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    cmd = htd("train", "analyze", "--checkpoint", str(run / eval_link(run)), "--json")
+    _run(state, f"analyze/{preset}", cmd, stdout=dest)
+    data = json.loads(dest.read_text()) | {"step": step}
+    dest.write_text(json.dumps(data))
+    return dict(data)
+
+
+def dream_lines(found: dict[str, dict[str, Any]], png: Path | None, doc: Path) -> list[str]:
+    """The touch-dreaming table: per preset the mean over the horizon and the first, middle
+    and last horizon steps of each figure."""
+    if not found:
+        return []
+    rows = []
+    for p, r in found.items():
+        for k, label in (("force_mae", "future force MAE (normalized)"),
+                         ("latent_cosine", "latent cosine to the EMA target"),
+                         ("tactile_mae", "future taxel MAE ([0, 1])")):  # fmt: skip
+            if k not in r:
+                continue
+            v = r[k]
+            rows.append(f"| `{p}` | {label} | {r[k + '_mean']:.4f} | {v[0]:.4f} "
+                        f"| {v[len(v) // 2]:.4f} | {v[-1]:.4f} |")  # fmt: skip
+    any_r = next(iter(found.values()))
+    lines = [
+        f"Touch dreaming on held-out episodes (`htd train analyze`, {any_r['samples']} samples "
+        f"of {any_r['val_episodes']} validation episodes, horizon {any_r['horizon']}):",
+        "",
+        "| model | figure | mean over the horizon | step 1 | middle step | last step |",
+        "|---|---|---|---|---|---|",
+        *rows,
+        "",
+    ]
+    if png is not None:
+        lines += [f"![touch dreaming]({png.relative_to(doc.parent)})", ""]
+    return lines
+
+
 def _in_parallel(jobs: int, calls: list[tuple[Any, tuple[Any, ...]]]) -> None:
     """Run `calls` with `jobs` at a time, in order. The first failure (or Ctrl-C) stops
     the calls not yet started, waits for the running ones, and is raised."""
@@ -601,11 +656,15 @@ def main(args: argparse.Namespace) -> int:
         _in_parallel(args.eval_jobs,
                      [(evaluate, (args, out, state, p, slots)) for p in args.presets])  # fmt: skip
     if "report" in args.stages:
-        from htd.plots import curves_png
+        from htd.plots import curves_png, dream_png
 
         doc = Path(args.doc)
         png = curves_png(out, args.presets, doc.parent / "results" / f"{args.task}_curves.png")
+        found = {p: r for p in DREAMERS if p in args.presets
+                 and (r := analyze(args, out, state, p)) is not None}  # fmt: skip
+        dream = dream_png(found, doc.parent / "results" / f"{args.task}_dreaming.png")
         text = report(args, out, state, args.presets)
+        text += "\n" + "\n".join(dream_lines(found, dream, doc))
         if png is not None:
             rel = png.relative_to(doc.parent)
             text += ("\nTraining and validation loss, and the validation success of each "

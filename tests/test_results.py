@@ -43,6 +43,11 @@ def _episode(rec: Path, seed: int, complete: bool = True, success: bool = True,
     return path
 
 
+FAKE_ANALYSIS = {"samples": 64, "val_episodes": 2, "horizon": 3, "force_mae": [0.1, 0.2, 0.3],
+                 "force_mae_mean": 0.2, "latent_cosine": [0.9, 0.8, 0.7],
+                 "latent_cosine_mean": 0.8}  # fmt: skip
+
+
 def _fake_run(calls: list[list[str]], logs: list[Path] | None = None) -> Any:
     logs = [] if logs is None else logs
 
@@ -57,7 +62,9 @@ def _fake_run(calls: list[list[str]], logs: list[Path] | None = None) -> Any:
         if log is not None:
             logs.append(log)
         state.add(stage, ["htd", *cmd[3:]], 1.5)
-        if stdout is not None:  # an eval: seed 1_000_000 falls, others succeed
+        if stdout is not None and "analyze" in cmd:
+            stdout.write_text(json.dumps(FAKE_ANALYSIS))
+        elif stdout is not None:  # an eval: seed 1_000_000 falls, others succeed
             seeds = [int(a) for a in cmd[cmd.index("--seeds") + 1 : cmd.index("--json")]]
             eps = [{"seed": s, "reason": "success", "success": True, "score": 1.0,
                     "duration_s": 9.0} for s in seeds]  # fmt: skip
@@ -90,7 +97,8 @@ def test_stages_resume_where_their_outputs_stop(tmp_path: Path, monkeypatch: Any
     argv = ["--out", str(out), "--demos", "5", "--steps", "80", "--eval-episodes", "2",
             "--presets", "act", "htd", "--doc", str(doc)]  # fmt: skip
     assert _results(argv) == 0
-    collect, train, *evals = calls
+    collect, train, *evals, analyze = calls
+    assert analyze[:2] == ["train", "analyze"] and "runs/htd/latest" in analyze[3]
     assert collect[:2] == ["collect", "--task"] and collect[collect.index("--episodes") + 1] == "2"
     assert collect[collect.index("--seed") + 1] == "3"  # continues after seeds 0..2
     assert train[:3] == ["train", "--preset", "act"] and train[-2:] == ["--resume", "latest"]
@@ -403,6 +411,9 @@ def test_select_evaluates_each_kept_checkpoint_on_validation_seeds_and_picks_the
         calls.append(args)
         state.add(stage, ["htd", *args], 1.0)
         if stdout is None:
+            return
+        if "analyze" in args:
+            stdout.write_text(json.dumps(FAKE_ANALYSIS))
             return
         ckpt = Path(args[args.index("--checkpoint") + 1])
         seeds = [int(a) for a in args[args.index("--seeds") + 1 : args.index("--json")]]
