@@ -17,8 +17,10 @@
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import logging
+import re
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -38,6 +40,39 @@ log = logging.getLogger("htd.bus")
 M = TypeVar("M", bound=Message)
 
 DEFAULT_RENDEZVOUS = "tcp/127.0.0.1:7447"
+
+
+_HOST = re.compile(
+    r"^(?=.{1,253}$)([A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$"
+)  # noqa: E501
+
+
+def endpoint_error(ep: str) -> str:
+    """Why zenoh could never use the locator `ep` ("" if it looks usable): PROTO/HOST:PORT
+    with a real IP address (v6 in brackets) or host name and a port in 0..65535, or
+    unixsock-stream/PATH. tls and quic need certificate settings this config lacks."""
+    proto, sep, addr = ep.partition("/")
+    if not sep or proto not in ("tcp", "udp", "quic", "tls", "unixsock-stream"):
+        return (f"bad endpoint {ep!r}; expected PROTO/ADDRESS with PROTO one of tcp, udp, "
+                "quic, tls, unixsock-stream (e.g. tcp/127.0.0.1:7447)")  # fmt: skip
+    if proto == "unixsock-stream":
+        return "" if addr else f"endpoint {ep!r} has no socket path"
+    if proto in ("tls", "quic"):
+        return (f"endpoint {ep!r}: {proto} needs certificates, which this bus config has no "
+                "settings for; use tcp (loopback or a trusted network)")  # fmt: skip
+    host, sep, port = addr.rpartition(":")
+    if not sep:
+        return f"endpoint {ep!r} has no port"
+    if not port.isdigit() or int(port) > 65535:
+        return f"endpoint {ep!r}: port {port!r} is not a number in 0..65535"
+    bare = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    try:
+        ipaddress.ip_address(bare)
+    except ValueError:
+        looks_ipv4 = bare.replace(".", "").isdigit()
+        if looks_ipv4 or not _HOST.match(bare):
+            return f"endpoint {ep!r}: {host} is not an IP address or host name"
+    return ""
 
 
 @dataclass(frozen=True)
@@ -65,14 +100,9 @@ class BusConfig:
             ("listen", self.listen),
         ):
             for ep in eps:
-                proto, sep, addr = ep.partition("/")
-                if not sep or proto not in ("tcp", "udp", "quic", "tls", "unixsock-stream"):
-                    raise ConfigError(
-                        f"bus.{key}: bad endpoint {ep!r}; expected PROTO/ADDRESS with PROTO "
-                        "one of tcp, udp, quic, tls, unixsock-stream (e.g. tcp/127.0.0.1:7447)"
-                    )
-                if proto in ("tcp", "udp", "quic", "tls") and ":" not in addr:
-                    raise ConfigError(f"bus.{key}: endpoint {ep!r} has no port")
+                why = endpoint_error(ep)
+                if why:
+                    raise ConfigError(f"bus.{key}: {why}")
         if self.mode == "client" and not (self.connect or self.rendezvous):
             raise ConfigError("bus.mode: 'client' needs bus.connect or bus.rendezvous")
         if self.lease_ms < 100:

@@ -45,6 +45,9 @@ log = logging.getLogger("htd.service")
 M = TypeVar("M", bound=Message)
 
 
+MAX_RATE_HZ = 1000  # [Hz]; physics runs at 200 Hz, no service needs more
+
+
 @dataclass(frozen=True)
 class ServiceConfig:
     """What every service has. Service configs subclass this and add their own keys."""
@@ -57,8 +60,9 @@ class ServiceConfig:
     bus: BusConfig = field(default_factory=BusConfig)
 
     def __post_init__(self) -> None:
-        if self.rate_hz <= 0:
-            raise ConfigError(f"rate_hz: {self.rate_hz} must be > 0")
+        if not 0 < self.rate_hz <= MAX_RATE_HZ:
+            raise ConfigError(f"rate_hz: {self.rate_hz:g} must be > 0 and at most {MAX_RATE_HZ} "
+                              "(a faster loop only spins the CPU)")  # fmt: skip
         if self.clock not in ("realtime", "lockstep"):
             raise ConfigError(f"clock: {self.clock!r}; valid: 'realtime', 'lockstep'")
         if self.clock == "lockstep" and self.rate_hz > self.physics_hz:

@@ -56,6 +56,53 @@ def test_bus_endpoint_is_checked() -> None:
         BusConfig(rendezvous="tcp/127.0.0.1")
 
 
+@pytest.mark.parametrize(
+    ("endpoint", "needle"),
+    [
+        ("tcp/999.1.1.1:7447", "999.1.1.1 is not an IP address or host name"),
+        ("tcp/127.0.0.1:notaport", "port 'notaport' is not a number in 0..65535"),
+        ("tcp/127.0.0.1:70000", "port '70000' is not a number in 0..65535"),
+        ("tcp/bad_host!:7447", "is not an IP address or host name"),
+        ("tls/127.0.0.1:7447", "tls needs certificates"),
+        ("quic/127.0.0.1:7447", "quic needs certificates"),
+    ],
+)
+def test_endpoints_that_cannot_work_are_refused(endpoint: str, needle: str) -> None:
+    """#20: these were accepted and the service ran cut off from everyone."""
+    with pytest.raises(ConfigError, match="bus.connect") as e:
+        BusConfig(connect=(endpoint,))
+    assert needle in str(e.value)
+
+
+@pytest.mark.parametrize(
+    "endpoint", ["tcp/127.0.0.1:7447", "tcp/localhost:0", "tcp/[::1]:7447", "tcp/robot-1.lan:7447",
+                 "udp/10.0.0.2:7447", "unixsock-stream//tmp/htd.sock"],
+)  # fmt: skip
+def test_good_endpoints_pass(endpoint: str) -> None:
+    assert BusConfig(connect=(endpoint,)).connect == (endpoint,)
+
+
+def test_a_rate_that_would_spin_is_refused() -> None:
+    """#20: rate_hz=1e9 ran a busy loop."""
+    with pytest.raises(ConfigError, match=r"rate_hz: 1e\+09 .* at most 1000"):
+        from_dict(ServiceConfig, {"rate_hz": 1e9})
+    assert from_dict(ServiceConfig, {"rate_hz": 1000.0, "clock": "realtime"}).rate_hz == 1000.0
+
+
+def test_a_missing_replay_file_is_refused_before_anything_starts(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """#20: teleop crashed with a traceback, restarted 6 times and collect never exited."""
+    r = subprocess.run(
+        htd_cmd("collect", "--task", "insert_t", "--episodes", "1", "--out", str(tmp_path),
+                "--replay", str(tmp_path / "nonexistent.mcap")),
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert (
+        "replay_file" in r.stderr and "nonexistent.mcap" in r.stderr and "no such file" in r.stderr
+    )
+    assert "Traceback" not in r.stderr
+
+
 def test_service_config_checks() -> None:
     with pytest.raises(ConfigError, match="clock"):
         from_dict(ServiceConfig, {"clock": "wall"})

@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import sys
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -42,6 +43,8 @@ class TeleopConfig(ServiceConfig):
             )
         if self.operator == "replay" and not self.replay_file:
             raise ConfigError("replay_file: needed with operator = 'replay'")
+        if self.operator == "replay" and not Path(self.replay_file).is_file():
+            raise ConfigError(f"replay_file: {self.replay_file}: no such file")
 
 
 def frame_to_sample(f: m.OperatorFrame) -> OperatorSample:
