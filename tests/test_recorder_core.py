@@ -103,6 +103,43 @@ def test_one_file_per_episode_with_its_metadata(tmp_path: Path) -> None:
     assert (second["episode"], second["success"]) == ("4", "false")
 
 
+def test_a_hang_that_loses_a_stop_and_a_start_never_merges_two_episodes(tmp_path: Path) -> None:
+    """#20: a recorder hang lost episode 3's stop and episode 4's start (FIFO overflow);
+    episode 4's stop then closed episode 3's file as complete. Now that file is marked
+    incomplete with the reason, and training's rule (is_complete) skips it."""
+    from training.episodes import is_complete
+
+    rec, feed = recorder(tmp_path)
+    feed.start(episode=3)
+    feed.put(m.JOINTS, m.JointState(q=np.zeros(53)))
+    feed.seq[m.EPISODE.suffix] += 2  # the lost stop of 3 and start of 4: a gap on `episode`
+    feed.put(m.JOINTS, m.JointState(q=np.ones(53)))
+    feed.stop(episode=4)
+    feed.start(episode=5)
+    feed.stop(episode=5)
+    rec.close()
+    assert len(rec.files) == 2
+    _, meta = contents(rec.files[0])
+    ep = meta["episode"][0]
+    assert ep["complete"] == "false" and ep["episode"] == "3"
+    assert "stop of episode 4 does not match the start of episode 3" in ep["reason"]
+    assert not is_complete({k: v[0] for k, v in meta.items()}, {})
+    good = contents(rec.files[1])[1]["episode"][0]
+    assert (good["episode"], good["complete"], good["reason"]) == ("5", "true", "done")
+
+
+def test_a_lost_episode_event_inside_a_file_marks_it_incomplete(tmp_path: Path) -> None:
+    """Start and stop match, but an episode event went missing between them (a stop and a
+    start of episodes whose files never opened): the file's window is not one episode."""
+    rec, feed = recorder(tmp_path)
+    feed.start(episode=3)
+    feed.seq[m.EPISODE.suffix] += 1
+    feed.stop(episode=3)
+    rec.close()
+    ep = contents(rec.files[0])[1]["episode"][0]
+    assert ep["complete"] == "false" and "episode events lost" in ep["reason"]
+
+
 def test_messages_between_episodes_are_held_for_the_next_file(tmp_path: Path) -> None:
     rec, feed = recorder(tmp_path, hold_s=1.0)
     feed.put(m.CMD_BODY, m.BodyCommand(height=0.1), age_s=5.0)  # too old: dropped
@@ -180,7 +217,7 @@ def test_split_none_writes_one_file_with_every_episode(tmp_path: Path) -> None:
     for ep in (1, 2):
         feed.start(episode=ep)
         feed.put(m.CMD_BODY, m.BodyCommand())
-        feed.stop()
+        feed.stop(episode=ep)
     rec.close()
     assert len(rec.files) == 1 and rec.files[0].name.startswith("session_")
     msgs, meta = contents(rec.files[0])

@@ -96,6 +96,7 @@ class Recorder:
         self.error: str | None = None
         self.write_ms: deque[float] = deque(maxlen=100_000)  # per message written [ms]
         self._start: tuple[EpisodeEvent, int] | None = None  # start event, its wall ns
+        self._start_lost = 0  # episode events lost in the window before the start
         self._held: deque[Held] = deque()
         self._types: dict[str, type[Message]] = {}  # per suffix, fixed by the first message
         self._seq = SeqTracker()
@@ -211,15 +212,37 @@ class Recorder:
                 self._open(episode_filename(ev, recv_ns))
                 self._write_held()
             self._start = (ev, recv_ns)
+            self._start_lost = self._episode_gaps()
             self._route(EPISODE.suffix, ev, data, recv_ns)
             return
         self._route(EPISODE.suffix, ev, data, recv_ns)  # stop
+        broken = self._not_one_episode(ev)
         if self.file is not None and self.cfg.split == "episode":
-            self._close_file(ev, text(ev.reason))
+            self._close_file(ev, text(ev.reason), broken=broken)
         elif self.file is not None:
-            meta = self._episode_meta(ev, text(ev.reason))
+            meta = self._episode_meta(ev, text(ev.reason), broken=broken)
             self._guard(lambda: self._file_add_metadata("episode", meta))
         self._start = None
+
+    def _episode_gaps(self) -> int:
+        """Episode events lost so far in this file's window (by sequence number)."""
+        ks = self.window.keys.get(self.prefix + EPISODE.suffix)
+        return ks.gaps if ks is not None else 0
+
+    def _not_one_episode(self, stop: EpisodeEvent) -> str:
+        """Why the window this stop closes is not exactly one episode ("" if it is): a stop
+        that does not match the start (a hang lost the stop and start in between: #20), or
+        episode events lost since the start."""
+        if self._start is None:
+            return f"stop of episode {int(stop.episode)} without its start"
+        start = self._start[0]
+        same = (int(start.episode), int(start.seed), text(start.task)) == (
+            int(stop.episode), int(stop.seed), text(stop.task))  # fmt: skip
+        if not same:
+            return (f"stop of episode {int(stop.episode)} does not match the start of episode "
+                    f"{int(start.episode)}: episode events were lost")  # fmt: skip
+        lost = self._episode_gaps() - self._start_lost
+        return f"episode events lost ({lost} by sequence number)" if lost else ""
 
     def _write(self, suffix: str, msg: Message, data: bytes, recv_ns: int) -> None:
         f = self.file
@@ -274,11 +297,12 @@ class Recorder:
         self._last_flush = time.monotonic()
         log.info("recording to %s", path)
 
-    def _close_file(self, stop: EpisodeEvent | None, reason: str, session: bool = False) -> None:
+    def _close_file(self, stop: EpisodeEvent | None, reason: str, session: bool = False,
+                    broken: str = "") -> None:  # fmt: skip
         f = self.file
         assert f is not None
         try:
-            f.add_metadata("episode", self._episode_meta(stop, reason, session))
+            f.add_metadata("episode", self._episode_meta(stop, reason, session, broken))
             f.add_metadata("recorder_stats", self.window.metadata())
             f.close()
         except OSError as e:
@@ -290,13 +314,16 @@ class Recorder:
         log.info("closed %s (%d messages, %.1f MB)", f.path, f.messages, f.size / 1e6)
 
     def _episode_meta(
-        self, stop: EpisodeEvent | None, reason: str, session: bool = False
+        self, stop: EpisodeEvent | None, reason: str, session: bool = False, broken: str = ""
     ) -> dict[str, str]:
         """An episode's record; `session`: the record that closes a session file, complete
-        (it names no episode: each had its own at its stop, or at close when cut short)."""
+        (it names no episode: each had its own at its stop, or at close when cut short);
+        `broken`: why the window is not one episode (then incomplete, with that reason)."""
         start = self._start[0] if self._start is not None else None
         ev = start if start is not None else stop  # the file is named after the start
         complete = session or (stop is not None and start is not None and reason != SHUTDOWN)
+        if broken:
+            complete, reason = False, f"{broken} (the stop's reason: {reason})"
         meta = {
             "task": text(ev.task) if ev is not None else "",
             "seed": str(int(ev.seed)) if ev is not None else "",
