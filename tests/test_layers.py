@@ -76,7 +76,7 @@ def private(imp: Import, root: Path) -> bool:
     not a name; third-party code is its own business)."""
     if imp.name is None or not imp.name.startswith("_") or imp.name.startswith("__"):
         return False
-    if imp.target.split(".")[0] not in ALLOWED:
+    if imp.target.split(".")[0] not in (*ALLOWED, "tests"):
         return False
     if imp.target == imp.module:
         return False
@@ -90,7 +90,8 @@ def test_nothing_imports_upward() -> None:
 
 
 def test_no_private_names_across_modules() -> None:
-    found = all_imports(ROOT)
+    tests = [imp for p in sorted((ROOT / "tests").glob("*.py")) for imp in imports_of(p, ROOT)]
+    found = all_imports(ROOT) + tests
     bad = [f"{i.module}:{i.line} imports {i.target}.{i.name}" for i in found if private(i, ROOT)]
     assert not bad, "private names imported from another module:\n" + "\n".join(bad)
 

@@ -11,7 +11,7 @@ import rerun as rr
 
 from common.bus import BusConfig
 from common.config import ConfigError
-from services.viewer.cli import _start_sinks, view_main
+from services.viewer.cli import start_sinks, view_main
 from services.viewer.process import RerunProcess
 from tests.conftest import htd_cmd, wait_for
 
@@ -53,7 +53,7 @@ def _listening(pid: int) -> set[tuple[str, int]]:
 def test_serve_binds_loopback_and_the_server_ends_with_the_viewer() -> None:
     children: list[RerunProcess] = []
     try:
-        sinks = _start_sinks(children, None, True, False, "127.0.0.1", 0, 0, "1GB", "64MiB")
+        sinks = start_sinks(children, None, True, False, "127.0.0.1", 0, 0, "1GB", "64MiB")
         assert len(sinks) == 1 and len(children) == 1
         server = children[0]
 

@@ -89,7 +89,7 @@ def view_main(
     rec = rr.RecordingStream(APP_ID)
     try:
         try:
-            sinks = _start_sinks(
+            sinks = start_sinks(
                 children, save, serve, spawn, bind, port, web_port, memory_limit,
                 server_memory_limit, footer=source is not None,
             )  # fmt: skip
@@ -118,7 +118,7 @@ def view_main(
             print(f"wrote {save}", flush=True)
 
 
-def _start_sinks(
+def start_sinks(
     children: list[RerunProcess],
     save: str | None,
     serve: bool,
