@@ -92,8 +92,11 @@ class Input(Generic[M]):
         self.sync = sync
         self.msg: M | None = None
         self.stale_ticks = 0
+        self.frozen = False  # poll takes nothing (the in-process lockstep runner sets it)
 
     def poll(self) -> None:
+        if self.frozen:
+            return
         while (m := self.sub.try_recv()) is not None:
             self.msg = m
 
@@ -191,6 +194,19 @@ class Service(Generic[C]):
         if install_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: self._stop.set())
+        self.open()
+        try:
+            self.loop(max_ticks)
+        finally:
+            self.teardown()
+            log.info("%s down after %d ticks", self.name, self.ticks)
+        return 0
+
+    def open(self, clock: bool = True) -> None:
+        """Everything before the first tick: `setup`, the status publisher, the episode
+        subscriber (if `episode_started` is overridden) and the clock subscriber (unless
+        `clock` is False: for a caller that ticks the service itself, e.g. the in-process
+        lockstep runner, common/inproc.py), then the liveliness token. `run` calls it."""
         self.setup()
         self._status = self.bus.publisher(status_topic(self.name))
         self._status_msg = ServiceStatus(pid=os.getpid())
@@ -202,18 +218,12 @@ class Service(Generic[C]):
             self._episodes: Subscriber[EpisodeEvent] = self.bus.subscriber(
                 EPISODE, mode="fifo", depth=256
             )
-        if self.ticks_on_clock:
+        if self.ticks_on_clock and clock:
             self._clock_in: Subscriber[Clock] = self.bus.subscriber(
                 CLOCK, mode="fifo" if lockstep else "latest", depth=4096
             )
         self.bus.declare_token(self.name)
         log.info("%s up (%s, %.1f Hz)", self.name, self.cfg.clock, self.cfg.rate_hz)
-        try:
-            self.loop(max_ticks)
-        finally:
-            self.teardown()
-            log.info("%s down after %d ticks", self.name, self.ticks)
-        return 0
 
     def loop(self, max_ticks: int | None) -> None:
         """The tick loop: on the realtime clock, or on the sim's lockstep clock. The sim
@@ -254,17 +264,26 @@ class Service(Generic[C]):
             ack.step[...] = step
             ack_pub.put(ack, c.sim_ns)
 
-    def _wait_synced(self, tick: Tick, dt_ns: int) -> None:
+    def _wait_synced(self, tick: Tick, dt_ns: int, wait: bool = True) -> int:
+        """Take each synced input's messages up to its producer's tick at or before this
+        step, waiting up to lockstep_timeout_s (`wait`) or not at all (in one process,
+        where nothing can arrive meanwhile); returns how many inputs fell short."""
         deadline = time.perf_counter() + self.cfg.lockstep_timeout_s
+        short = 0
         for inp in self.inputs:
             if inp.sync is None:
                 continue
             want = inp.sync.last_at_or_before(tick.step) * dt_ns
             while inp.msg is None or inp.msg.sim_ns < want:
-                m = inp.sub.recv(timeout=max(0.0, deadline - time.perf_counter()))
+                if wait:
+                    m = inp.sub.recv(timeout=max(0.0, deadline - time.perf_counter()))
+                else:
+                    m = inp.sub.try_recv()
                 if m is None:
+                    short += 1
                     break
                 inp.msg = m
+        return short
 
     def run_tick(self, tick: Tick, period: float | None) -> None:
         """One tick: poll inputs, mark stale ones, call `step`. `period` [s] is None in

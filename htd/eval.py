@@ -119,27 +119,43 @@ def evaluate(
 ) -> tuple[list[dict[str, Any]], str]:
     """Run the profile (whose sim runs `seeds` in turn) until every seed has finished;
     returns (results, error)."""
-    results: list[dict[str, Any]] = []
-    started: dict[int, int] = {}  # episode -> sim_ns of its start event
-
-    def see(ev: m.EpisodeEvent) -> str:
-        if why := interrupted(ev):
-            return why
-        if int(ev.seed) != seeds[len(results)]:
-            return ""
-        if int(ev.event) == 0:
-            started[int(ev.episode)] = ev.sim_ns
-        elif text(ev.reason) not in NOT_COUNTED:
-            results.append(_result(ev, started.get(int(ev.episode))))
-            _progress(results[-1], len(results), len(seeds))
-        return ""
-
+    tally = EpisodeTally(seeds)
+    results = tally.results
     with ZenohBus(prof.bus) as bus:
         events = bus.subscriber(m.EPISODE, mode="fifo")
         status = bus.subscriber(m.POLICY_STATUS, mode="latest")
-        end = run_episodes(prof, events, see, lambda: len(results) >= len(seeds), stop,
+        end = run_episodes(prof, events, tally.see, lambda: len(results) >= len(seeds), stop,
                            timeout_s, check=lambda: refused(status))  # fmt: skip
     return results, run_error(end, seeds, len(results), timeout_s)
+
+
+class EpisodeTally:
+    """The results of a run over `seeds` from the sim's episode events, in order (also
+    used by the in-process runner, htd/eval_inproc.py)."""
+
+    def __init__(self, seeds: list[int], progress: bool = True) -> None:
+        self.seeds = seeds
+        self.progress = progress
+        self.results: list[dict[str, Any]] = []
+        self.started: dict[int, int] = {}  # episode -> sim_ns of its start event
+
+    @property
+    def done(self) -> bool:
+        return len(self.results) >= len(self.seeds)
+
+    def see(self, ev: m.EpisodeEvent) -> str:
+        """Take one event; why the run cannot go on ("" if it can)."""
+        if why := interrupted(ev):
+            return why
+        if self.done or int(ev.seed) != self.seeds[len(self.results)]:
+            return ""
+        if int(ev.event) == 0:
+            self.started[int(ev.episode)] = ev.sim_ns
+        elif text(ev.reason) not in NOT_COUNTED:
+            self.results.append(_result(ev, self.started.get(int(ev.episode))))
+            if self.progress:
+                _progress(self.results[-1], len(self.results), len(self.seeds))
+        return ""
 
 
 def run_error(end: RunEnd, seeds: list[int], done: int, timeout_s: float | None) -> str:
@@ -215,12 +231,21 @@ def eval_main(
     overrides: list[str] | None = None,
     record: str | None = None,
     timeout_s: float | None = None,
+    in_process: bool = False,
+    jobs: int = 1,
 ) -> int:
     """Evaluate `checkpoint` (or each of `compare`, and `checkpoint` first if given) on the
-    same seeds. Prints one JSON object (or a table); 0 if every episode ran."""
+    same seeds. Prints one JSON object (or a table); 0 if every episode ran. `in_process`:
+    the same services in one process (htd/eval_inproc.py), on `jobs` worker processes."""
     ckpts = ([checkpoint] if checkpoint else []) + list(compare or [])
     if not ckpts:
         raise ConfigError("--checkpoint or --compare: name at least one checkpoint")
+    if jobs < 1:
+        raise ConfigError(f"--jobs: {jobs} must be >= 1")
+    if jobs > 1 and not in_process:
+        raise ConfigError("--jobs: needs --in-process (the processes run one stack)")
+    if in_process and record:
+        raise ConfigError("--record: needs the processes (the recorder); drop --in-process")
     run_seeds = eval_seeds(episodes, seeds)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -229,7 +254,15 @@ def eval_main(
     for ckpt in ckpts:
         prof = build_eval_profile(task, ckpt, run_seeds, profile, overrides, record)
         print(f"evaluating {ckpt} on {task}, seeds {run_seeds}", file=sys.stderr)
-        results, error = evaluate(prof, run_seeds, timeout_s, stop)
+        if in_process:
+            from .eval_inproc import evaluate_inproc
+
+            def prof_of(ss: list[int], ckpt: str = ckpt) -> Profile:
+                return build_eval_profile(task, ckpt, ss, profile, overrides)
+
+            results, error = evaluate_inproc(prof_of, run_seeds, timeout_s, stop, jobs)
+        else:
+            results, error = evaluate(prof, run_seeds, timeout_s, stop)
         s = summarize(task, ckpt, results)
         if error:
             s["error"] = error
