@@ -80,11 +80,14 @@ def run_stack(
     stop: threading.Event | None = None,
     progress: bool = True,
     trace: list[tuple[int, str]] | None = None,
+    tap: list[tuple[str, bytes]] | None = None,
 ) -> tuple[list[dict[str, Any]], str]:
     """Run `prof` (whose sim runs `seeds` in turn) in this process until every seed has
     finished; returns (results, error), as `htd.eval.evaluate` does. `trace`, if given,
-    collects (step, service) in tick order."""
+    collects (step, service) in tick order; `tap` every message (key suffix, bytes) in
+    the order published, as a recorder would see them."""
     bus = MemBus(prof.bus)
+    raw = bus.raw_subscriber(depth=1 << 20) if tap is not None else None
     sim, services = build_stack(prof, bus)
     events = bus.subscriber(m.EPISODE, mode="fifo", depth=1 << 16)
     status = bus.subscriber(m.POLICY_STATUS, mode="latest")
@@ -98,9 +101,14 @@ def run_stack(
             if why := tally.see(ev):
                 error = error or why
 
+    def take_raw() -> None:
+        while raw is not None and tap is not None and (got := raw.try_recv()) is not None:
+            tap.append(got)
+
     def after_step(step: int) -> None:
         nonlocal error
         take_events()
+        take_raw()
         if step % 50 == 0:  # a status message is at most ~1 s old: check now and then
             error = error or refused(status)
             if t_end is not None and time.monotonic() > t_end:
@@ -118,6 +126,7 @@ def run_stack(
         driver.trace = trace
         sim.loop(sys.maxsize)
         take_events()
+        take_raw()
     finally:
         for svc in reversed(opened):
             svc.teardown()
