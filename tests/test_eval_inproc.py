@@ -143,14 +143,50 @@ def _eval_json(*extra: str) -> dict:
     return json.loads(r.stdout)
 
 
+def _masked(data: bytes) -> bytes:
+    """A message's bytes without its sequence number and wall stamp (header bytes 16-24,
+    32-40: docs/wire-format.md)."""
+    return data[:16] + data[24:32] + data[40:]
+
+
+def _recorded(folder: Path) -> dict[str, list[bytes]]:
+    """Every bus message of the recordings in `folder`, by key suffix, each once."""
+    from mcap.reader import make_reader
+
+    out: dict[str, dict[bytes, bytes]] = {}
+    for path in sorted(folder.glob("*.mcap")):
+        with path.open("rb") as f:
+            for _, ch, msg in make_reader(f).iter_messages():
+                if ch.topic.startswith("htd/"):  # not the recorder's foxglove channels
+                    out.setdefault(ch.topic.split("/", 2)[2], {})[msg.data[16:24]] = msg.data
+    return {k: list(v.values()) for k, v in out.items()}
+
+
 @pytest.mark.slow
-def test_an_in_process_episode_equals_the_processes_one(rendezvous: str) -> None:
-    """One seed through the processes and in one process: the same episode (success,
-    reason, end time, score), to the float. ~40 s here (2-core VM): ~25 s processes."""
-    seeds = ["--seeds", str(EVAL_SEED0 + 2)]
-    procs = _eval_json(*seeds, "--bus", f"rendezvous={rendezvous}")
-    inproc = _eval_json(*seeds, "--in-process")
-    assert inproc == procs
+def test_an_in_process_episode_equals_the_processes_one(rendezvous: str, tmp_path: Path) -> None:
+    """One seed through the processes (recorded) and in one process: the same episode
+    (success, reason, end time, score), and every message the services and the sim sent
+    (commands, targets, chunks, state, images, clock, episode events) the same bytes in
+    the same order, but for its wall stamp. ~70 s here (2-core VM, busy)."""
+    from htd.eval_inproc import run_stack
+
+    seed = EVAL_SEED0 + 2
+    procs = _eval_json("--seeds", str(seed), "--bus", f"rendezvous={rendezvous}",
+                       "--record", str(tmp_path))  # fmt: skip
+    tap: list[tuple[str, bytes]] = []
+    prof = build_eval_profile("insert_t", str(CKPT), [seed])
+    results, err = run_stack(prof, [seed], progress=False, tap=tap)
+    assert not err
+    assert results == procs["per_episode"]
+    recorded = _recorded(tmp_path)
+    skip = ("status/", "ack/", "policy/status")  # wall-time paced, or only across processes
+    topics = [k for k in recorded if not k.startswith(skip)]
+    assert {"cmd/body", "target/lower", "policy/chunk", "camera/head_left"} <= set(topics)
+    for key in topics:
+        rec = recorded[key]
+        lo, hi = (int.from_bytes(rec[i][24:32], "little") for i in (0, -1))
+        mine = [d for k, d in tap if k == key and lo <= int.from_bytes(d[24:32], "little") <= hi]
+        assert [_masked(d) for d in mine] == [_masked(d) for d in rec], key
 
 
 @pytest.mark.slow
