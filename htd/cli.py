@@ -294,10 +294,12 @@ def _add_commands(sub: Any, command: str | None) -> None:
     p.add_argument("--timeout", type=float, default=None)
     p.add_argument("--set", action="append", metavar="SERVICE.KEY=VALUE")
     p.add_argument("--json", action="store_true")
-    p.add_argument("--in-process", action="store_true",
-                   help="the same services in one process, lockstep (no zenoh): faster")  # fmt: skip
-    p.add_argument("--jobs", type=int, default=1,
-                   help="with --in-process: worker processes, each a run of consecutive seeds")  # fmt: skip
+    p.add_argument(
+        "--in-process", action="store_true", help="the same services in one process (faster)"
+    )
+    p.add_argument(
+        "--jobs", type=int, default=1, help="with --in-process: worker processes (seed runs)"
+    )
     add_bus_args(p)
     p.set_defaults(func=cmd_eval)
 

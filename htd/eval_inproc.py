@@ -55,8 +55,10 @@ def build_stack(prof: Profile, bus: Any) -> tuple[Any, list[Service[Any]]]:
             continue
         cls = service_class(spec.kind)
         if not cls.ticks_on_clock:
-            raise ConfigError(f"service {spec.name} ({spec.kind}) does not tick on the clock; "
-                              "in-process evaluation runs only ticking services (no --record)")  # fmt: skip
+            raise ConfigError(
+                f"service {spec.name} ({spec.kind}) does not tick on the clock; in-process "
+                "evaluation runs only ticking services (no --record)"
+            )
         cfg = from_dict(cls.config_type, prof.resolved(spec), prefix=f"service.{spec.name}.config.")
         if cfg.clock != "lockstep":
             raise ConfigError(f"service {spec.name}: in-process evaluation needs clock = lockstep")
