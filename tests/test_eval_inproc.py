@@ -167,7 +167,7 @@ def test_an_in_process_episode_equals_the_processes_one(rendezvous: str, tmp_pat
     """One seed through the processes (recorded) and in one process: the same episode
     (success, reason, end time, score), and every message the services and the sim sent
     (commands, targets, chunks, state, images, clock, episode events) the same bytes in
-    the same order, but for its wall stamp. ~70 s here (2-core VM, busy)."""
+    the same order, but for its wall stamp. 92 s here (2-core VM, busy: 1 run)."""
     from htd.eval_inproc import run_stack
 
     seed = EVAL_SEED0 + 2
@@ -192,7 +192,7 @@ def test_an_in_process_episode_equals_the_processes_one(rendezvous: str, tmp_pat
 @pytest.mark.slow
 def test_jobs_give_the_runs_of_their_seeds() -> None:
     """--jobs 2 over 3 seeds: the runs [s0, s1] and [s2] on two workers, merged in seed
-    order; each equal to the same run on one worker. ~45 s here."""
+    order; each equal to the same run on one worker. 40 s here (busy 2-core VM: 1 run)."""
     from htd.eval_inproc import run_stack
 
     seeds = [EVAL_SEED0, EVAL_SEED0 + 1, EVAL_SEED0 + 2]
