@@ -356,7 +356,8 @@ def _eval(args: argparse.Namespace, out: Path, state: State, preset: str, dest: 
           stage: str | None = None) -> None:  # fmt: skip
     run = out / "runs" / preset
     ckpt = checkpoint if checkpoint is not None else run / eval_link(run)
-    cmd = htd("eval", "--task", args.task, "--checkpoint", str(ckpt),
+    inproc = ["--in-process"] if getattr(args, "in_process", False) else []
+    cmd = htd("eval", "--task", args.task, "--checkpoint", str(ckpt), *inproc,
               "--episodes", str(len(seeds)), "--seeds", *map(str, seeds), "--json",
               *bus_args(args),
               *sum((["--set", s] for s in [*args.eval_set, *bus]), []))  # fmt: skip
@@ -627,6 +628,12 @@ def add_args(ap: argparse.ArgumentParser) -> None:
         "evaluate the best (0: evaluate the last)",
     )
     ap.add_argument("--select-episodes", type=int, default=10, help="validation seeds")
+    ap.add_argument(
+        "--in-process",
+        action="store_true",
+        help="run every evaluation with `htd eval --in-process` (the same services in one "
+        "process, same results, ~3.5x faster here); default: through processes",
+    )
     ap.add_argument("--doc", default="docs/results.md", help="where the table is written")
     ap.add_argument("--stages", nargs="+", default=list(STAGES), choices=STAGES)
 

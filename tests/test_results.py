@@ -457,6 +457,12 @@ def test_select_training_keeps_a_checkpoint_at_every_compared_step(
             "4", "--stages", "train"]  # fmt: skip
     assert _results(argv) == 0
     assert "ckpt_every=20" in calls[0] and "keep_last=0" in calls[0]
+    calls.clear()
+    run = tmp_path / "res" / "runs" / "htd"
+    (run / "step_0000080").mkdir(parents=True)
+    (run / "latest").symlink_to("step_0000080")
+    assert _results([*argv[:-2], "--stages", "eval", "--in-process", "--eval-episodes", "1"]) == 0
+    assert calls[0][:2] == ["eval", "--task"] and "--in-process" in calls[0]
     assert results.select_steps(80, 4) == [20, 40, 60, 80]
     assert results.select_steps(100, 3) == [33, 66, 99, 100]
     tie = {"success_rate": 0.5, "score_mean": 0.5}
