@@ -5,9 +5,10 @@ Every patch of common.robot.TACTILE_PATCHES is reshaped to its row-major grid an
 through its own small CNN: one conv layer for small patches (3x3 tips), two for the large
 ones. Patches of the same grid shape are batched as one grouped convolution (groups = one
 per patch), which keeps their weights separate and their outputs independent; for the
-two-layer groups the forward pass runs each patch's branch as its own ungrouped
-convolution on slices of the same weights (`per_patch`): the same numbers, ~3x faster on
-CPU than a grouped convolution at these sizes (training/bench notes in docs/training.md).
+two-layer groups the forward pass over many frames (the EMA teacher's H future frames of
+every sample) runs each patch's branch as its own ungrouped convolution on slices of the
+same weights (`per_patch`, from PER_PATCH_MIN frames): the same numbers, 2.4-2.6x faster
+on CPU than oneDNN's grouped convolution at 960 frames, slower at a few frames.
 Each patch
 is pooled to pool x pool, the patches of a region are flattened and concatenated, and a
 per-region MLP maps them to a latent_dim embedding. Both hands share the encoder.
@@ -27,6 +28,8 @@ from .layers import MLP
 
 #: Patches with at most this many taxels get the one-layer CNN branch.
 SMALL_PATCH: int = 16
+#: From this many hand frames on, two-layer groups run one patch branch at a time.
+PER_PATCH_MIN: int = 64
 
 
 class PatchGroup(nn.Module):
@@ -47,13 +50,15 @@ class PatchGroup(nn.Module):
         if rows * cols > SMALL_PATCH:
             layers += [nn.Conv2d(c, c, 3, padding=1, groups=n), nn.GELU()]
         self.cnn = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(pool))
-        # grouped convolutions are slow on CPU (oneDNN); one branch at a time is not
+        # grouped convolutions are slow on CPU (oneDNN) on many frames; one branch at a time
+        # is not (measured: 2.4-2.6x faster at 960 frames, slower below ~64: PER_PATCH_MIN)
         self.per_patch = n > 1 and rows * cols > SMALL_PATCH
 
     def forward(self, x: Tensor) -> Tensor:
         N = x.shape[0]
         g = x[:, self.index].view(N, self.n, self.rows, self.cols)  # (N, n, rows, cols)
-        y = self._branches(g) if self.per_patch else self.cnn(g)  # (N, n*C, pool, pool)
+        fast = self.per_patch and N >= PER_PATCH_MIN
+        y = self._branches(g) if fast else self.cnn(g)  # (N, n*C, pool, pool)
         return y.view(N, self.n, self.out_dim)  # (N, n, C*pool*pool)
 
     def _branches(self, g: Tensor) -> Tensor:
