@@ -167,6 +167,7 @@ class Child:
     proc: subprocess.Popen[bytes] | None = None
     restarts: int = 0
     next_start: float = 0.0
+    reported: bool = False  # its exit without restart was logged
 
     def start(self) -> None:
         self.proc = subprocess.Popen(self.argv, preexec_fn=_pdeathsig)
@@ -249,6 +250,9 @@ class Supervisor:
             if code is None:
                 continue
             if not c.spec.restart:
+                if not c.reported:
+                    c.reported = True
+                    self._report_down(c, code)
                 continue
             if c.next_start == 0.0:
                 delay = min(10.0, 0.5 * 2**c.restarts)
@@ -258,6 +262,23 @@ class Supervisor:
                 c.restarts += 1
                 c.next_start = 0.0
                 c.start()
+
+    def _report_down(self, c: Child, code: int) -> None:
+        """One clear line for a service that exited and is not restarted, naming those
+        that require it in lockstep (#20: a killed policy under `htd up eval` said nothing
+        while the chain stalled)."""
+        waiting = [s.name for s in self.profile.service if s.name != c.spec.name
+                   and c.spec.name in (self.profile.resolved(s).get("required") or {})]  # fmt: skip
+        why = (
+            (
+                f"; {', '.join(waiting)} require{'s' if len(waiting) == 1 else ''} it in "
+                "lockstep: the run is stalled until the profile is stopped"
+            )
+            if waiting
+            else ""
+        )
+        log.error("%s exited with %d and is not restarted (restart = false in profile %s)%s",
+                  c.spec.name, code, self.profile.name, why)  # fmt: skip
 
     def down(self) -> None:
         live = [c for c in reversed(self.children) if c.proc and c.proc.poll() is None]

@@ -121,3 +121,32 @@ def test_set_overrides_reach_a_service_config_or_the_profile() -> None:
     with pytest.raises(ConfigError, match=r"--set foo...: neither a profile key .* nor a "
                        r"service of this profile \(exercise, lbc, sim\)"):  # fmt: skip
         load_profile("lbc-lockstep", ["foo.x=1"], resolve=service_class)
+
+
+def test_a_required_service_down_for_good_is_reported_once(caplog) -> None:  # type: ignore[no-untyped-def]
+    """#20: SIGKILL of the policy under `htd up eval` (restart = false, by design) said
+    nothing while the lockstep chain stalled; now one error line names who waits for it."""
+    import logging
+
+    from common.supervisor import Child, Supervisor
+
+    class Dead:
+        pid = 4242
+
+        def poll(self) -> int:
+            return -9
+
+    prof = load_profile("eval", resolve=service_class)
+    sup = Supervisor(prof)
+    spec = next(s for s in prof.service if s.name == "policy")
+    assert not spec.restart
+    sup.children.append(Child(spec, [], proc=Dead()))  # type: ignore[arg-type]
+    with caplog.at_level(logging.ERROR, logger="htd.supervisor"):
+        sup._watch()
+        sup._watch()
+    lines = [r.getMessage() for r in caplog.records if "not restarted" in r.getMessage()]
+    assert len(lines) == 1, lines
+    assert (
+        "policy exited with -9 and is not restarted (restart = false in profile eval)" in lines[0]
+    )
+    assert "sim requires it in lockstep: the run is stalled" in lines[0]
