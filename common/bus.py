@@ -75,6 +75,21 @@ def endpoint_error(ep: str) -> str:
     return ""
 
 
+def loopback(ep: str) -> bool:
+    """Whether a locator only reaches this machine (a loopback IP, `localhost`, or a unix
+    socket)."""
+    proto, _, addr = ep.partition("/")
+    if proto == "unixsock-stream":
+        return True
+    host = addr.rpartition(":")[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: it may resolve to any interface
+
+
 @dataclass(frozen=True)
 class BusConfig:
     """Zenoh session settings. Endpoints use zenoh locators, e.g. tcp/127.0.0.1:7447."""
@@ -90,6 +105,7 @@ class BusConfig:
     shm_threshold: int = 3072  # payloads of at least this many bytes use shared memory
     lease_ms: int = 1000  # a hung peer's liveliness token drops after this
     rt_heap: bool = True  # keep freed heap and serve large blocks from it (common.rtmem)
+    listen_any: bool = False  # allow listening on a non-loopback address (the network)
 
     def __post_init__(self) -> None:
         if not self.robot or "/" in self.robot or "*" in self.robot:
@@ -103,6 +119,18 @@ class BusConfig:
                 why = endpoint_error(ep)
                 if why:
                     raise ConfigError(f"bus.{key}: {why}")
+        listened = (*((self.rendezvous,) if self.rendezvous and self.mode == "peer" else ()),
+                    *self.listen)  # fmt: skip
+        exposed = [ep for ep in listened if not loopback(ep)]
+        if exposed and not self.listen_any:
+            raise ConfigError(
+                f"bus: {', '.join(exposed)} listens beyond this machine (anyone who reaches it "
+                "can command the robot); set bus.listen_any = true to allow it, or use a "
+                "loopback address such as tcp/127.0.0.1:7447"
+            )
+        if exposed:
+            log.warning("bus: listening beyond this machine on %s (bus.listen_any): nothing "
+                        "authenticates peers there", ", ".join(exposed))  # fmt: skip
         if self.mode == "client" and not (self.connect or self.rendezvous):
             raise ConfigError("bus.mode: 'client' needs bus.connect or bus.rendezvous")
         if self.lease_ms < 100:

@@ -34,7 +34,9 @@ services:
     init: true
     restart: unless-stopped
     ports:
-      - "7447:7447/tcp"
+      # loopback only unless told: HTD_ROUTER_BIND=0.0.0.0 exposes the router to the network,
+      # where nothing authenticates peers (anyone who reaches it can command the robot)
+      - "${HTD_ROUTER_BIND:-127.0.0.1}:7447:7447/tcp"
 
   sim:
     <<: *htd

@@ -82,6 +82,28 @@ def test_good_endpoints_pass(endpoint: str) -> None:
     assert BusConfig(connect=(endpoint,)).connect == (endpoint,)
 
 
+@pytest.mark.parametrize(
+    "over",
+    [{"rendezvous": "tcp/0.0.0.0:7447"}, {"listen": ["tcp/192.168.1.5:7450"]},
+     {"rendezvous": "tcp/[::]:7447"}, {"listen": ["tcp/robot-1.lan:7450"]}],
+)  # fmt: skip
+def test_listening_beyond_this_machine_needs_listen_any(over: dict, caplog) -> None:  # type: ignore[no-untyped-def]
+    """#20: `--bus rendezvous=tcp/0.0.0.0:...` silently listened on every interface."""
+    with pytest.raises(ConfigError, match="listens beyond this machine .* bus.listen_any = true"):
+        from_dict(BusConfig, over)
+    with caplog.at_level("WARNING", logger="htd.bus"):
+        cfg = from_dict(BusConfig, {**over, "listen_any": True})
+    assert cfg.listen_any and "nothing authenticates peers" in caplog.text
+
+
+def test_loopback_and_connecting_out_need_nothing() -> None:
+    assert (
+        BusConfig(rendezvous="tcp/localhost:7447", listen=("tcp/[::1]:7450",)).listen_any is False
+    )
+    BusConfig(connect=("tcp/10.0.0.2:7447",))  # connecting to a router elsewhere: fine
+    BusConfig(mode="client", rendezvous="tcp/10.0.0.2:7447")  # a client does not listen
+
+
 def test_a_rate_that_would_spin_is_refused() -> None:
     """#20: rate_hz=1e9 ran a busy loop."""
     with pytest.raises(ConfigError, match=r"rate_hz: 1e\+09 .* at most 1000"):

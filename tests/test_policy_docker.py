@@ -30,7 +30,7 @@ def test_compose_runs_each_profile_service_on_the_router() -> None:
     spec = yaml.safe_load(COMPOSE.read_text())
     services = spec["services"]
     assert services["router"]["image"].startswith("eclipse/zenoh")
-    assert "7447:7447/tcp" in services["router"]["ports"]
+    assert services["router"]["ports"] == ["${HTD_ROUTER_BIND:-127.0.0.1}:7447:7447/tcp"]
     for compose_profile, profile in (("eval", "eval"), ("teleop", "collect")):
         expected = {s.name for s in load_profile(profile, resolve=service_class).service}
         active = {
