@@ -6,6 +6,7 @@ from __future__ import annotations
 import ast
 import importlib.util
 import json
+import signal
 import subprocess
 from pathlib import Path
 from typing import Any
@@ -102,6 +103,10 @@ def test_up_on_a_free_port_via_bus(rendezvous: str, procs: list[subprocess.Popen
     procs.append(sup)
     with ZenohBus(BusConfig(rendezvous=rendezvous)) as bus:
         alive = wait_for(lambda: {"talker", "listener"} <= bus.alive(timeout=0.3), timeout=40)
+    # a clean stop: a SIGKILLed supervisor once left a talker behind that had its SIGTERM
+    # (PDEATHSIG) while still starting up
+    sup.send_signal(signal.SIGINT)
+    assert sup.wait(timeout=30) == 0
     assert alive, "the profile's services did not come up on the --bus rendezvous"
 
 
