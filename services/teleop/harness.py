@@ -25,7 +25,7 @@ from scipy.spatial.transform import Rotation
 
 from common import messages as m
 from common.bus import BusConfig
-from common.g1.rates import PHYSICS_DT, PHYSICS_PER_CONTROL
+from common.g1.rates import PHYSICS_DT, PHYSICS_PER_CONTROL, PHYSICS_STEP_NS
 from common.membus import MemBus
 from common.service import Service, Tick
 from common.spatial import quat_yaw
@@ -114,7 +114,7 @@ class Harness:
         )
 
     def tick(self) -> bool:
-        sim_ns = self.step * 5_000_000
+        sim_ns = self.step * PHYSICS_STEP_NS
         self._publish_state(sim_ns)
         tick = Tick(self.n, sim_ns, time.time_ns(), self.step)
         for s in self.services:
