@@ -66,6 +66,35 @@ def test_float32_actor_is_the_model(name):
         torch.testing.assert_close(got[k], want[k], rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize("stages", [2, 3])
+def test_cnn_backbone_has_the_resnet_cut_shape(stages):
+    """backbone="cnn" gives the same feature map (channels, stride) as the ResNet-18 cut
+    it replaces, with fewer parameters, and runs through the deployment path."""
+    models = {b: tiny("htd", image_hw=(48, 64), backbone_stages=stages, backbone=b)
+              for b in ("resnet18", "cnn")}  # fmt: skip
+    x = torch.rand(2, 3, 48, 64)
+    with torch.inference_mode():
+        a, b = (models[k].tokenizer.backbone(x) for k in ("resnet18", "cnn"))
+    assert a.shape == b.shape == (2, 64 * 2 ** (stages - 1), 48 >> stages + 1, 64 >> stages + 1)
+    count = {
+        k: sum(p.numel() for p in m.tokenizer.backbone.parameters()) for k, m in models.items()
+    }
+    assert count["cnn"] < count["resnet18"] / 2
+    model = models["cnn"]
+    obs = example_obs(model)
+    want, got = model.act(obs), Actor(model, backbone_bf16=False)(obs)
+    for k in want:
+        torch.testing.assert_close(got[k], want[k], rtol=1e-4, atol=1e-5)
+
+
+def test_cnn_backbone_refuses_imagenet_settings():
+    for bad in (dict(backbone_norm="frozen_bn"), dict(backbone_weights="r18.safetensors")):
+        with pytest.raises(ValueError, match="backbone='cnn'"):
+            preset("htd", backbone="cnn", **bad)
+    with pytest.raises(ValueError, match="valid: resnet18, cnn"):
+        preset("htd", backbone="vit")
+
+
 @pytest.mark.parametrize("name", ["htd", "act"])
 def test_bf16_backbone_stays_close(name):
     model = tiny(name, image_hw=(48, 64), backbone_stages=2)

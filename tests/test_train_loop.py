@@ -19,7 +19,7 @@ from training.dataset import ChunkDataset
 from training.episodes import Episode, load_episode
 from training.models import load_checkpoint
 from training.synthetic_episodes import tiny_model, write_synthetic_dataset, write_synthetic_episode
-from training.train import load_episodes, lr_factor, provenance, train, wanted
+from training.train import load_episodes, lr_factor, provenance, random_shift, train, wanted
 
 
 @pytest.fixture(scope="module")
@@ -124,6 +124,40 @@ def test_resume_latest_and_keep_last(data: Path, tmp_path: Path) -> None:
     assert sorted(p.name for p in out.glob("step_*")) == ["step_0000004", "step_0000006"]
     with pytest.raises(ValueError, match="model config differs"):
         train(_cfg(data, out, steps=8, preset="htd", resume="latest"))
+
+
+def test_random_shift_moves_each_image_within_the_pad() -> None:
+    """Every image is its padded self cropped at an offset in [0, 2 pad], drawn per image;
+    the same seed draws the same shifts (a resumed run), other keys are left alone."""
+    torch.manual_seed(0)
+    imgs = torch.rand(6, 3, 12, 16)
+    batch = {"cam": imgs.clone(), "proprio": torch.zeros(6, 4)}
+    random_shift(batch, ("cam",), 2, seed=7)
+    padded = torch.nn.functional.pad(imgs, (2, 2, 2, 2), mode="replicate")
+    offsets = []
+    for i in range(6):
+        crops = {(y, x): padded[i, :, y : y + 12, x : x + 16] for y in range(5) for x in range(5)}
+        hits = [off for off, crop in crops.items() if torch.equal(batch["cam"][i], crop)]
+        assert len(hits) == 1, i
+        offsets.append(hits[0])
+    assert len(set(offsets)) > 1  # not one shift for the whole batch
+    again = {"cam": imgs.clone()}
+    random_shift(again, ("cam",), 2, seed=7)
+    assert torch.equal(again["cam"], batch["cam"])
+    assert torch.equal(batch["proprio"], torch.zeros(6, 4))
+
+
+def test_training_with_random_shift_runs_and_resumes_identically(
+    data: Path, tmp_path: Path
+) -> None:
+    full, resumed = tmp_path / "full", tmp_path / "resumed"
+    train(_cfg(data, full, steps=8, augment_shift=3))
+    train(_cfg(data, resumed, steps=8, augment_shift=3, resume=str(full / "step_0000004")))
+    a = load_file(full / "step_0000008" / "model.safetensors")
+    b = load_file(resumed / "step_0000008" / "model.safetensors")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    plain = load_file(train(_cfg(data, tmp_path / "plain", steps=8)) / "model.safetensors")
+    assert any(not torch.equal(a[k], plain[k]) for k in a)  # the shifts changed training
 
 
 def test_lr_schedule_warms_up_then_decays() -> None:

@@ -30,6 +30,9 @@ class TrainConfig:
     betas: tuple[float, float] = (0.9, 0.999)
     warmup_steps: int = 1_000  # linear warm-up from 0, then cosine to min_lr_ratio x lr
     min_lr_ratio: float = 0.1
+    # random-shift image augmentation (DrQ): each camera image of a training sample is padded
+    # by this many pixels (edge replicated) and cropped back at a random offset; 0 = off
+    augment_shift: int = 0
     grad_clip: float = 1.0  # max global grad norm; 0 disables clipping
     amp: bool = True  # bf16 autocast on CUDA (ignored on CPU)
     seed: int = 0
@@ -60,7 +63,7 @@ class TrainConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name}: {getattr(self, name)} must be >= 1")
-        for name in ("warmup_steps", "num_workers", "keep_last", "cpu_threads"):
+        for name in ("warmup_steps", "num_workers", "keep_last", "cpu_threads", "augment_shift"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}: {getattr(self, name)} must be >= 0")
         if self.lr <= 0 or self.lr_backbone < 0 or self.weight_decay < 0 or self.grad_clip < 0:

@@ -146,6 +146,21 @@ def provenance(train: list[Episode], val: list[Episode], world: int) -> dict[str
     }
 
 
+def random_shift(batch: dict[str, Tensor], keys: tuple[str, ...], pad: int, seed: int) -> None:
+    """DrQ's random shift, in place: every image of `keys` (B, 3, H, W) is padded by `pad`
+    pixels (edge replicated) and cropped back to H x W at an offset drawn per sample and
+    camera from `seed` (so a resumed run draws the same shifts)."""
+    gen = torch.Generator().manual_seed(seed)
+    for k in keys:
+        x = batch[k]
+        n, _, h, w = x.shape
+        padded = torch.nn.functional.pad(x, (pad, pad, pad, pad), mode="replicate")
+        off = torch.randint(0, 2 * pad + 1, (n, 2), generator=gen).tolist()
+        batch[k] = torch.stack(
+            [padded[i, :, dy : dy + h, dx : dx + w] for i, (dy, dx) in enumerate(off)]
+        )
+
+
 def to_device(batch: dict[str, Tensor], device: torch.device) -> dict[str, Tensor]:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
@@ -261,6 +276,10 @@ def _train(
         t0 = time.perf_counter()
         batch = to_device(next(batches), device)
         wait += time.perf_counter() - t0
+        if cfg.augment_shift:
+            random_shift(
+                batch, mcfg.cameras, cfg.augment_shift, (cfg.seed * 1_000_003 + step) * world + rank
+            )
         lr_scale = lr_factor(step, cfg)
         for g in opt.param_groups:
             g["lr"] = g["base_lr"] * lr_scale

@@ -47,6 +47,7 @@ _CHOICES: Final[dict[str, tuple[str, ...]]] = {
     "readout": ("experts", "chunk"),
     "dream_tactile": ("none", "latent", "raw"),
     "backbone_norm": ("group", "frozen_bn"),
+    "backbone": ("resnet18", "cnn"),
 }
 
 
@@ -64,6 +65,7 @@ class ModelConfig:
     # --- inputs ---
     cameras: tuple[str, ...] = CAMERAS
     image_hw: tuple[int, int] = (60, 80)  # half the sim's 120x160 cameras, same 4:3 aspect
+    backbone: str = "resnet18"  # image encoder; "cnn": a plain 2-conv-per-stage CNN, same output
     backbone_stages: int = 2  # ResNet-18 residual stages kept: 2 = cut after layer2 (stride 8)
     backbone_norm: str = "group"  # GroupNorm(8) from scratch; "frozen_bn" for ImageNet weights
     backbone_weights: str | None = None  # local ResNet-18 state dict; nothing is downloaded
@@ -124,6 +126,10 @@ class ModelConfig:
             raise ValueError(f"cameras={self.cameras}; choose distinct ones from {CAMERAS}")
         if len(self.image_hw) != 2 or min(self.image_hw) < 32:
             raise ValueError(f"image_hw={self.image_hw}: two sizes, each >= 32")
+        if self.backbone == "cnn" and (self.backbone_weights or self.backbone_norm != "group"):
+            raise ValueError(
+                "backbone='cnn' trains from scratch: backbone_norm='group', no weights"
+            )
         if self.backbone_stages not in (1, 2, 3, 4):
             raise ValueError(f"backbone_stages={self.backbone_stages}; valid: 1, 2, 3, 4")
         for f in dataclasses.fields(self):

@@ -83,6 +83,48 @@ def _group_norm(channels: int) -> nn.Module:
     return nn.GroupNorm(8, channels)
 
 
+class SmallCNN(ImageBackbone):
+    """A plain CNN sized for 48x64-96x128 images, with the ResNet cut's output shape:
+    `stages` + 1 blocks, each a stride-2 3x3 convolution (and, after the first, a 3x3
+    convolution), with GroupNorm(8) and ReLU, 32, 64, 128, ... channels: stride 2^(stages+1) and
+    64 x 2^(stages-1) channels, as ResNet-18 cut after `stages` stages. From scratch only
+    (no ImageNet weights to load)."""
+
+    def __init__(self, stages: int, norm: str) -> None:  # noqa: ARG002 (norm: always group)
+        nn.Module.__init__(self)
+        layers: list[nn.Module] = []
+        c_in = 3
+        for i in range(stages + 1):
+            c = 32 * 2**i
+            layers += [
+                nn.Conv2d(c_in, c, 3, stride=2, padding=1, bias=False),
+                _group_norm(c),
+                nn.ReLU(inplace=True),
+            ]
+            if i:  # a second convolution after the first block (full-resolution cost)
+                layers += [nn.Conv2d(c, c, 3, padding=1, bias=False), _group_norm(c), nn.ReLU()]
+            c_in = c
+        self.net = nn.Sequential(*layers)
+        self.out_channels = c_in
+        self.register_buffer(
+            "mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False
+        )
+        self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.to(memory_format=torch.channels_last)
+
+    def features(self, x: Tensor) -> Tensor:
+        return self.net(x)
+
+    def load_weights(self, path: str) -> None:
+        raise ValueError(f"backbone=cnn has no pretrained weights to load ({path})")
+
+
+def image_backbone(cfg: ModelConfig) -> ImageBackbone:
+    """The configured image encoder: `resnet18` (cut) or `cnn` (SmallCNN)."""
+    cls = SmallCNN if cfg.backbone == "cnn" else ImageBackbone
+    return cls(cfg.backbone_stages, cfg.backbone_norm)
+
+
 class SlotTokenizer(nn.Module):
     """n learnable slot queries cross-attend to a projected feature sequence."""
 
@@ -160,7 +202,7 @@ class ObsTokenizer(nn.Module):
         super().__init__()
         self.cfg = cfg
         d, slots = cfg.d_model, cfg.tokenizer == "slots"
-        self.backbone = ImageBackbone(cfg.backbone_stages, cfg.backbone_norm)
+        self.backbone = image_backbone(cfg)
         c = self.backbone.out_channels
         self.state_keys = {OBS_PROPRIO_BODY: cfg.dim_body, OBS_PROPRIO_HAND: cfg.dim_hand}
         if cfg.touch_inputs:
