@@ -198,8 +198,9 @@ def select(args: argparse.Namespace, out: Path, state: State, preset: str) -> No
         made = {"step": step, "task": args.task, "eval_set": sorted(args.eval_set)}
         have = _read_eval(dest, made)
         if have is None or sorted(e["seed"] for e in have["per_episode"]) != seeds:
+            # one checkpoint at a time, on --eval-jobs workers (in-process)
             _eval(args, out, state, preset, dest, seeds, [], None, checkpoint=ckpt,
-                  stage=f"select/{preset}")  # fmt: skip
+                  stage=f"select/{preset}", jobs=args.eval_jobs)  # fmt: skip
             have = json.loads(dest.read_text()) | made
             dest.write_text(json.dumps(have))
         table[step] = have
@@ -353,10 +354,12 @@ def merge_evals(have: dict[str, Any] | None, new: dict[str, Any]) -> dict[str, A
 
 def _eval(args: argparse.Namespace, out: Path, state: State, preset: str, dest: Path,
           seeds: list[int], bus: list[str], log: Path | None, checkpoint: Path | None = None,
-          stage: str | None = None) -> None:  # fmt: skip
+          stage: str | None = None, jobs: int = 1) -> None:  # fmt: skip
     run = out / "runs" / preset
     ckpt = checkpoint if checkpoint is not None else run / eval_link(run)
     inproc = ["--in-process"] if getattr(args, "in_process", False) else []
+    if inproc and jobs > 1:
+        inproc += ["--jobs", str(jobs)]
     cmd = htd("eval", "--task", args.task, "--checkpoint", str(ckpt), *inproc,
               "--episodes", str(len(seeds)), "--seeds", *map(str, seeds), "--json",
               *bus_args(args),

@@ -485,3 +485,31 @@ def test_the_report_draws_the_curves_from_the_run_files(tmp_path: Path) -> None:
     png = curves_png(tmp_path / "res", ["htd", "act"], tmp_path / "doc" / "c.png")
     assert png is not None and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert curves_png(tmp_path / "res", ["act"], tmp_path / "x.png") is None  # no metrics
+
+
+def test_select_runs_each_checkpoint_on_the_eval_jobs_in_process(
+    tmp_path: Path, monkeypatch: Any
+) -> None:
+    """With --in-process, the select stage evaluates one checkpoint at a time on
+    --eval-jobs workers (`htd eval --in-process --jobs N`); through processes, one stack."""
+    run = tmp_path / "res" / "runs" / "htd"
+    (run / "step_0000010").mkdir(parents=True)
+    calls: list[list[str]] = []
+
+    def run_cmd(state: results.State, stage: str, cmd: list[str], stdout: Path | None = None,
+                log: Path | None = None) -> None:  # fmt: skip
+        calls.append(cmd)
+        eps = [{"seed": results.VAL_SEED0, "reason": "done", "success": True, "score": 1.0}]
+        assert stdout is not None
+        stdout.write_text(json.dumps(summarize("insert_t", "c", eps)))
+
+    monkeypatch.setattr(results, "_run", run_cmd)
+    base = ["--out", str(tmp_path / "res"), "--steps", "10", "--presets", "htd", "--select",
+            "1", "--select-episodes", "1", "--eval-jobs", "2", "--stages", "select"]  # fmt: skip
+    assert _results([*base, "--in-process"]) == 0
+    assert calls[0][calls[0].index("--in-process") :][:3] == ["--in-process", "--jobs", "2"]
+    for f in (tmp_path / "res" / "select" / "htd").glob("*.json"):
+        f.unlink()
+    calls.clear()
+    assert _results(base) == 0
+    assert "--jobs" not in calls[0] and "--in-process" not in calls[0]
