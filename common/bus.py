@@ -5,8 +5,11 @@
   connects to the rendezvous; zenoh's gossip then links every pair of peers directly.
   Whoever holds the rendezvous may exit: the next session to retry takes it over.
   Multi-host: set `connect` to a zenoh router's endpoint (and `multicast` if wanted).
-- Inputs never block a loop: a subscriber is a zenoh RingChannel(1) ("latest") or a
-  FifoChannel ("fifo") read with `try_recv`; no work runs inside zenoh callbacks.
+- Inputs never block a loop: a subscriber is a one-slot "latest" value or a zenoh
+  FifoChannel ("fifo"), read with `try_recv`. A "latest" slot is filled by a zenoh callback
+  that first checks the buffer (header, schema, size: `Message.decode`, whose field views
+  are lazy, so this is cheap): a buffer that does not decode is counted and never displaces
+  the last good one, so a flood of garbage on a key leaves the reader its last good value.
 - Payloads of at least `shm_threshold` bytes go through zenoh shared memory between
   processes of one host (zenoh's transport optimisation copies them into its pool in
   Rust; measured here, the Python `ZShmMut.__setitem__` path is ~10x slower than that).
@@ -22,7 +25,7 @@ import json
 import logging
 import re
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Generic, Literal, Protocol, TypeVar
@@ -253,6 +256,25 @@ class Subscriber(Generic[M]):
         self.counters = Counters()
         self._last_seq: int | None = None
         self._logged: set[str] = set()
+        if mode == "latest":
+            source.check = self.check  # a bad buffer never displaces the last good one
+
+    def check(self, data: bytes) -> bool:
+        """Whether `data` decodes as this topic's type; a bad buffer is counted (and logged
+        once per reason). Called by a "latest" source before it replaces its value (in the
+        zenoh callback thread)."""
+        try:
+            self.type.decode(data)
+        except WireError as e:
+            self._bad(e)
+            return False
+        return True
+
+    def _bad(self, e: WireError) -> None:
+        self.counters.bad[e.reason] += 1
+        if e.reason not in self._logged:
+            self._logged.add(e.reason)
+            log.warning("dropping malformed message on %s (%s): %s", self.key, e.reason, e)
 
     def try_recv(self) -> M | None:
         """The next (fifo) or newest (latest) valid message, or None if there is none."""
@@ -283,10 +305,7 @@ class Subscriber(Generic[M]):
         try:
             msg = self.type.decode(data)
         except WireError as e:
-            self.counters.bad[e.reason] += 1
-            if e.reason not in self._logged:
-                self._logged.add(e.reason)
-                log.warning("dropping malformed message on %s (%s): %s", self.key, e.reason, e)
+            self._bad(e)
             return None
         self.counters.received += 1
         last = self._last_seq
@@ -306,28 +325,39 @@ class Subscriber(Generic[M]):
 
 
 class Source(Protocol):
-    """Where a subscriber's buffers come from (a zenoh channel, or the in-memory bus)."""
+    """Where a subscriber's buffers come from (a zenoh channel, or the in-memory bus).
+
+    `check`, set by a "latest" subscriber, is asked before a buffer replaces the value."""
+
+    check: Callable[[bytes], bool] | None
 
     def try_recv(self) -> bytes | None: ...
     def close(self) -> None: ...
 
 
 class ZenohSource:
+    """ "latest": a one-slot value, filled by a zenoh callback with the buffers that pass
+    `check`; "fifo": a zenoh FifoChannel of `depth`, every buffer in order."""
+
     def __init__(self, session: zenoh.Session, key: str, mode: str, depth: int) -> None:
         if mode not in ("latest", "fifo"):
             raise ConfigError(f"subscriber mode {mode!r}; valid: 'latest', 'fifo'")
-        handler: Any = (
-            zenoh.handlers.RingChannel(1) if mode == "latest" else zenoh.handlers.FifoChannel(depth)
-        )
-        self._sub = session.declare_subscriber(key, handler)
+        self.check: Callable[[bytes], bool] | None = None
         self.shm_received = 0  # sampled buffers that arrived in zenoh shared memory
         self._large = 0  # buffers big enough to travel in shared memory
+        self._slot: deque[bytes] = deque(maxlen=1)  # append/popleft are atomic
+        self._latest = mode == "latest"
+        handler: Any = self._on_sample if self._latest else zenoh.handlers.FifoChannel(depth)
+        self._sub = session.declare_subscriber(key, handler)
 
-    def try_recv(self) -> bytes | None:
-        sample = self._sub.try_recv()
-        if sample is None:
-            return None
-        payload = sample.payload
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        """zenoh's callback thread: keep the buffer if it passes `check`."""
+        data = self._bytes(sample.payload)
+        check = self.check
+        if check is None or check(data):
+            self._slot.append(data)
+
+    def _bytes(self, payload: zenoh.ZBytes) -> bytes:
         data = payload.to_bytes()
         if len(data) >= 3072:
             # `as_shm` costs ~10 us a call: check until one has come through shared
@@ -336,6 +366,15 @@ class ZenohSource:
             if (self.shm_received == 0 and self._large <= 1024) or self._large % 256 == 0:
                 self.shm_received += _is_shm(payload)
         return data
+
+    def try_recv(self) -> bytes | None:
+        if self._latest:
+            try:
+                return self._slot.popleft()
+            except IndexError:
+                return None
+        sample = self._sub.try_recv()
+        return None if sample is None else self._bytes(sample.payload)
 
     def close(self) -> None:
         self._sub.undeclare()

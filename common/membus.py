@@ -7,6 +7,7 @@ is immediate and in order. It crosses no process boundary: use `ZenohBus` for th
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 from typing import Any, Literal
 
 from .bus import BusConfig, Publisher, RawSubscriber, Subscriber, key_of
@@ -18,6 +19,7 @@ class _Queue:
     def __init__(self, maxlen: int) -> None:
         self.items: deque[tuple[str, bytes]] = deque(maxlen=maxlen)
         self.closed = False
+        self.check: Callable[[bytes], bool] | None = None  # set by a "latest" subscriber
 
     def try_recv(self) -> bytes | None:
         return self.items.popleft()[1] if self.items else None
@@ -69,7 +71,7 @@ class MemBus:
     def _deliver(self, key: str, data: bytes) -> None:
         self._subs = [(e, q) for e, q in self._subs if not q.closed]
         for expr, q in self._subs:
-            if _matches(expr, key):
+            if _matches(expr, key) and (q.check is None or q.check(data)):
                 q.items.append((key, data))
 
     def inject(self, topic: Topic | str, data: bytes) -> None:

@@ -66,6 +66,53 @@ def test_malformed_buffers_on_the_wire_are_counted(procs, rendezvous) -> None:
         assert set(sub.counters.bad) == {"size", "schema"}
 
 
+FLOODER = """
+import sys, time
+from common.bus import BusConfig, ZenohBus, key_of
+from common.messages import CMD_BODY
+with ZenohBus(BusConfig(rendezvous=sys.argv[1])) as bus:
+    raw = bus.session.declare_publisher(key_of("g1", CMD_BODY))
+    time.sleep(0.5)
+    end = time.monotonic() + float(sys.argv[2])
+    while time.monotonic() < end:
+        for _ in range(1000):
+            raw.put(b"garbage, not a message")
+"""
+
+
+def test_a_garbage_flood_from_another_process_never_displaces_the_last_good_value(
+    procs, rendezvous
+) -> None:
+    """#20: undecodable bytes flooded on a key (another process, as fast as it can put)
+    are counted and dropped before they reach the "latest" slot: the reader keeps getting
+    the good messages, which are still sent at 100 Hz, and never reads garbage."""
+    with (
+        ZenohBus(BusConfig(rendezvous=rendezvous)) as a,
+        ZenohBus(BusConfig(rendezvous=rendezvous)) as b,
+    ):
+        sub = b.subscriber(CMD_BODY)
+        pub = a.publisher(CMD_BODY)
+        raw = []  # every sample on the key, as zenoh delivers it
+        tap = b.session.declare_subscriber(key_of("g1", CMD_BODY), lambda s: raw.append(1))
+        time.sleep(0.5)
+        procs.append(subprocess.Popen([sys.executable, "-c", FLOODER, rendezvous, "20"], cwd=ROOT))
+        assert wait_for(lambda: len(raw) > 10_000, timeout=20)  # the flood is on
+        got, reads = [], 0
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:
+            pub.put(BodyCommand(height=0.3), sim_ns=0)
+            time.sleep(0.01)
+            reads += 1
+            msg = sub.try_recv()
+            if msg is not None:
+                got.append(float(msg.height))
+        bad = sum(sub.counters.bad.values())
+        tap.undeclare()
+    assert len(got) >= 0.8 * reads, (len(got), reads)  # ~every good message got through
+    assert set(got) == {0.3}
+    assert bad > 1000, bad  # the flood arrived, and was counted
+
+
 # ~6.5 s, kept in the default suite: the only test of echo/hz/ps against a service process
 def test_echo_hz_and_ps_see_a_running_service(procs, rendezvous) -> None:
     bus = ["--bus", f"rendezvous={rendezvous}"]
