@@ -74,15 +74,22 @@ class RateClock:
 class TickResult(NamedTuple):
     step: int
     missing: tuple[str, ...]  # required services that did not answer in time
+    gone: tuple[str, ...] = ()  # of those, the ones whose liveliness token went away
 
 
 class LockstepDriver:
     """The sim side of lockstep: publish `clock` for a step, wait for the answers.
 
     `required` maps service name -> its rate [Hz]; a service answers only the steps of
-    its own schedule. A service that does not answer within `timeout_s` (wall) is
-    reported in `missing`; the caller applies the stale-command rule and goes on.
+    its own schedule. A service that does not answer within `timeout_s` (wall), or
+    within `gone_wait_s` once its liveliness token has gone, is reported in `missing`.
+    The sim then does not step (it pauses) and calls `tick` again for the same step:
+    the clock is published again, and only the services that have not answered that step
+    are waited for (a service that already answered it answers a repeat at once, without
+    ticking again), so a restarted or resumed service rejoins at the step it missed.
     """
+
+    gone_wait_s = 0.2  # wall time to wait for a service whose token has gone
 
     def __init__(
         self,
@@ -130,34 +137,31 @@ class LockstepDriver:
         self._msg.step[...] = step
         self._msg.dt_ns[...] = self.dt_ns
         self._clock.put(self._msg, sim_ns=step * self.dt_ns)
-        waiting = set(self.due(step))
+        waiting = {n for n in self.due(step) if self._answered[n] < step}
+        gone: set[str] = set()
+        timeout = self.timeout_s
         if self._alive is not None and waiting:
-            # a service that was up and whose token is gone will not answer: no waiting
+            # a service that was up and whose token is gone will not answer soon: a short
+            # wait (it may be back, e.g. restarted), then it is reported
             alive = self._alive.poll()
             self._seen |= alive
             gone = {n for n in waiting if n in self._seen and n not in alive}
             if gone:
-                waiting -= gone
-                for name in gone:
-                    self.timeouts[name] += 1
-                if not waiting:
-                    return TickResult(step, tuple(sorted(gone)))
-        else:
-            gone = set()
-        deadline = time.perf_counter() + self.timeout_s
+                timeout = min(timeout, self.gone_wait_s)
+        deadline = time.perf_counter() + timeout
         while waiting:
             for name in list(waiting):
                 while (ack := self._acks[name].try_recv()) is not None:
-                    self._answered[name] = int(ack.step)
+                    self._answered[name] = max(self._answered[name], int(ack.step))
                 if self._answered[name] >= step:
                     waiting.discard(name)
             if waiting and time.perf_counter() > deadline:
                 for name in waiting:
                     self.timeouts[name] += 1
-                return TickResult(step, tuple(sorted(waiting | gone)))
+                return TickResult(step, tuple(sorted(waiting)), tuple(sorted(waiting & gone)))
             if waiting:
                 time.sleep(0.00002)
-        return TickResult(step, tuple(sorted(gone)))
+        return TickResult(step, ())
 
 
 __all__ = ["Ack", "LockstepDriver", "RateClock", "Schedule", "TickResult"]

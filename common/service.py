@@ -254,6 +254,7 @@ class Service(Generic[C]):
         clock_in = self._clock_in
         ack_pub = self.bus.publisher(ack_topic(self.name))
         ack = Ack()
+        last = -1
         while not self._stop.is_set() and (max_ticks is None or self.ticks < max_ticks):
             c = clock_in.recv(timeout=0.05)
             if c is None:
@@ -262,6 +263,10 @@ class Service(Generic[C]):
             step = int(c.step)
             if not sched.is_tick(step):
                 continue
+            if step == last:  # the sim repeats a step while it waits for another service
+                ack_pub.put(ack, c.sim_ns)  # answered already: again, without ticking twice
+                continue
+            last = step
             tick = Tick(self.ticks, c.sim_ns, time.time_ns(), step)
             self._wait_synced(tick, int(c.dt_ns))
             self.run_tick(tick, None)

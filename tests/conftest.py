@@ -1,9 +1,15 @@
 """Shared pytest setup."""
 
+import contextlib
 import os
 
 # Offscreen rendering for the sim tests (mujoco reads this when first imported).
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+# torch (its triton) first: a process that has made an EGL context (Mesa's LLVM) and then
+# imports torchvision crashes in loading libtriton (seen here: SIGSEGV); the other order works
+with contextlib.suppress(ImportError):  # the suite's parts that need no torch
+    import torchvision  # noqa: F401
 
 
 import subprocess  # noqa: E402

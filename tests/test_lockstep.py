@@ -67,3 +67,54 @@ def test_a_missing_service_times_out_and_is_reported(rendezvous: str) -> None:
         assert r.missing == ("ghost",)
         assert driver.tick(1).missing == ()  # not due at step 1
         assert driver.timeouts["ghost"] == 1
+
+
+def test_the_clock_waits_for_a_hung_or_restarted_service_and_it_rejoins(
+    procs: list, rendezvous: str
+) -> None:
+    """#20: lockstep never advances without a required service. The consumer is stopped
+    (SIGSTOP, a hang) for 1.5 s, later killed and started again: each time the driver
+    reports it missing at that step and the sim does not step on; the service answers
+    the same step when it is back. No step is ticked twice (a repeated clock is answered
+    without ticking again)."""
+    import os
+    import signal
+    import time
+
+    start(procs, rendezvous, "Producer", "producer", 50.0, 50.0)
+    start(procs, rendezvous, "Consumer", "consumer", 50.0, 50.0)
+    consumer = procs[-1]
+    with ZenohBus(BusConfig(rendezvous=rendezvous)) as bus:
+        out = bus.subscriber(TARGET_UPPER, mode="fifo", depth=4096)
+        driver = LockstepDriver(bus, 200, {"producer": 50.0, "consumer": 50.0}, timeout_s=0.3)
+        assert driver.wait_for_services(timeout_s=30) == set()
+        pauses: dict[int, set[str]] = {}
+        gone: set[int] = set()
+        step, stopped, t0 = 0, 0.0, time.monotonic()
+        while step < 240 and time.monotonic() - t0 < 90:
+            if step == 80 and not stopped:
+                os.kill(consumer.pid, signal.SIGSTOP)
+                stopped = time.monotonic()
+            if stopped and time.monotonic() - stopped > 1.5:
+                os.kill(consumer.pid, signal.SIGCONT)
+                stopped = -1.0
+            if step == 160 and consumer is procs[1]:
+                consumer.kill()  # idle: it answered step 156 and waits for the clock
+                consumer.wait()
+                start(procs, rendezvous, "Consumer", "consumer", 50.0, 50.0)
+                consumer = procs[-1]
+            r = driver.tick(step)
+            if r.missing:
+                pauses.setdefault(step, set()).update(r.missing)
+                if r.gone:
+                    gone.add(step)
+                continue
+            step += 1
+        ticked = [int(m.q[0]) for m in iter(out.try_recv, None)]
+    assert step == 240, f"stuck at step {step}"
+    assert pauses.keys() == {80, 160} and all(v == {"consumer"} for v in pauses.values())
+    assert 160 in gone  # the killed one's token went (a stopped one's too, once its lease ends)
+    assert ticked == sorted(set(ticked)), "no step ticked twice"
+    # a stopped service loses its session (lease) and a new one starts one: the target of
+    # the step it rejoins at may go out before our subscription reaches it again
+    assert set(range(0, 240, 4)) - {80, 160} <= set(ticked)

@@ -14,6 +14,7 @@ from common import robot
 from common.bus import BusConfig, ZenohBus
 from common.config import ConfigError
 from common.membus import MemBus
+from common.messages import Ack, ack_topic
 from common.wire import text
 from services.sim.service import SimConfig, SimService
 from tests.conftest import ROOT, htd_cmd, wait_for
@@ -201,10 +202,27 @@ def test_sim_and_a_controller_in_lockstep_as_processes(procs, rendezvous) -> Non
     assert sup.wait(timeout=30) == 0
 
 
-def test_a_missing_controller_is_reported_and_targets_hold() -> None:
+def test_lockstep_pauses_without_a_required_controller_and_resumes_when_it_answers() -> None:
+    """#20: a required service that does not answer stops physics at that step (the state
+    and targets hold, `detail` says why); its answer resumes it; the next due step
+    without an answer pauses again."""
     sim, bus = make_sim(required={"ghost": 50.0}, lockstep_timeout_s=0.01)
-    ctrl = sim.physics.data.ctrl.copy()
+    ctrl, t0 = sim.physics.data.ctrl.copy(), sim.physics.time
+    joints = bus.subscriber(m.JOINTS, mode="fifo")
     for _ in range(5):
         sim.sim_step()
-    assert "missing=ghost(2)" in sim.detail()  # due at steps 0 and 4
+    assert sim.step_index == 0 and sim.physics.time == t0
+    assert "missing=ghost(5)" in sim.detail() and "PAUSED at step 0" in sim.detail()
+    assert sim.paused is not None and "ghost (no answer)" in sim.paused[1]
     np.testing.assert_array_equal(sim.physics.data.ctrl, ctrl)
+    stamps = [j.sim_ns for j in iter(joints.try_recv, None)]
+    assert stamps == [0] * 5  # the state of the step waited at, again for a rejoiner
+    ack, a = bus.publisher(ack_topic("ghost")), Ack()
+    a.step[...] = 0
+    ack.put(a, sim_ns=0)
+    for _ in range(4):  # step 0 answered; steps 1-3 are not the 50 Hz service's
+        sim.sim_step()
+    assert sim.step_index == 4 and sim.paused is None and sim.pauses == 1
+    assert sim.physics.time > t0
+    sim.sim_step()
+    assert sim.step_index == 4 and sim.paused is not None and sim.pauses == 2

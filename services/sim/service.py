@@ -24,7 +24,7 @@ from typing import Any, Literal
 import numpy as np
 
 from common import messages as m
-from common.clock import LockstepDriver, RateClock, Schedule
+from common.clock import LockstepDriver, RateClock, Schedule, TickResult
 from common.config import ConfigError
 from common.g1.cameras import CAMERA_TOPICS, CAMERAS
 from common.g1.model import G1ModelConfig
@@ -118,6 +118,11 @@ class SimService(Service[SimConfig]):
         self.seed = cfg.seeds[0] if cfg.seeds else cfg.seed
         self.missing: dict[str, int] = {}
         self.rtf = 0.0
+        # lockstep: the step the sim waits at for required services that did not answer
+        # (physics does not advance meanwhile), with why and since when (wall clock)
+        self.paused: tuple[int, str, float] | None = None
+        self.pauses = 0
+        self._attempted = -1  # the last step sim_step published (a repeat while paused)
 
     @property
     def done(self) -> bool:
@@ -138,6 +143,7 @@ class SimService(Service[SimConfig]):
             f"ep={self.episode} seed={self.seed} t={self.physics.time:.2f}s "
             f"rtf={self.rtf:.2f} rejected={rej} clamped={clamp}"
             + (f" missing={miss}" if miss else "")
+            + (f" PAUSED at step {self.paused[0]}: {self.paused[1]}" if self.paused else "")
             + (f" done={self.finished}/{self.cfg.episodes}" if self.done else "")
             + (" " + super().detail()).rstrip()
         )
@@ -180,15 +186,23 @@ class SimService(Service[SimConfig]):
         """One physics step with everything around it (public for tests)."""
         s = self.step_index
         sim_ns = s * PHYSICS_STEP_NS
+        repeat, self._attempted = s == self._attempted, s
         self._tick = self._tick._replace(sim_ns=sim_ns, wall_ns=time.time_ns(), step=s)
         if self.state_sched.is_tick(s):
-            self.ticks += 1
+            self.ticks += not repeat
+            # again while paused: a service that rejoins needs this step's state
             self._publish_state(self.physics.state(), sim_ns)
         if self.cfg.cameras and self.camera_sched.is_tick(s):
             self._publish_cameras(sim_ns)
         if self.driver is not None:
-            for name in self.driver.tick(s).missing:
+            res = self.driver.tick(s)
+            for name in res.missing:
                 self.missing[name] = self.missing.get(name, 0) + 1
+            if res.missing:  # lockstep never advances without its required services
+                self._pause(res)
+                return
+            if self.paused is not None:
+                self._resume()
         else:
             self._msgs.clock.step[...] = s
             self._msgs.clock.dt_ns[...] = PHYSICS_STEP_NS
@@ -197,6 +211,28 @@ class SimService(Service[SimConfig]):
         healthy = self.physics.step()
         self.step_index += 1
         self._episode_rules(healthy)
+
+    def _pause(self, res: TickResult) -> None:
+        gone = set(res.gone)
+        why = ", ".join(
+            f"{n} ({'its liveliness token is gone' if n in gone else 'no answer'})"
+            for n in res.missing
+        )
+        why = f"waiting for {why}"
+        if self.paused is None or self.paused[1] != why:
+            if self.paused is None:
+                self.pauses += 1
+            log.warning("lockstep paused at step %d (t=%.3f s): %s", res.step,
+                        self.physics.time, why)  # fmt: skip
+            since = self.paused[2] if self.paused is not None else time.monotonic()
+            self.paused = (res.step, why, since)
+        self.maybe_publish_status()
+
+    def _resume(self) -> None:
+        assert self.paused is not None
+        log.info("lockstep resumed at step %d after %.1f s (%s)", self.paused[0],
+                 time.monotonic() - self.paused[2], self.paused[1])  # fmt: skip
+        self.paused = None
 
     def _apply_targets(self) -> None:
         self._stale_now = []
