@@ -190,6 +190,33 @@ class Counters:
     lost: int = 0  # sequence gaps in a fifo subscriber: messages lost
     skipped: int = 0  # sequence gaps in a latest subscriber: overwritten by newer ones
     restarts: int = 0  # sequence went backwards: publisher restarted or a second one
+    publishers: int = 0  # distinct publishers (zenoh entity ids) in the last PUBLISHER_WINDOW_S
+
+
+PUBLISHER_WINDOW_S = 2.0  # a publisher counts as present this long after its last message
+
+
+class PublisherSet:
+    """The distinct publishers of one key seen in the last `PUBLISHER_WINDOW_S`, by the
+    zenoh entity id every bus publisher sends as its source info (a restarted publisher is
+    a new one: it shows as a second one until the old id ages out)."""
+
+    def __init__(self) -> None:
+        self._last: dict[tuple[str, int], float] = {}
+
+    def see(self, sample: zenoh.Sample) -> None:
+        info = sample.source_info
+        if info is None:  # not from a bus publisher (e.g. a raw zenoh put)
+            return
+        sid = info.source_id
+        ident = (str(sid.zid), sid.eid)
+        self._last[ident] = time.monotonic()
+
+    def count(self, now: float | None = None) -> int:
+        now = time.monotonic() if now is None else now
+        for ident in [i for i, t in self._last.items() if now - t > PUBLISHER_WINDOW_S]:
+            del self._last[ident]
+        return len(self._last)
 
 
 class Publisher(Generic[M]):
@@ -276,6 +303,14 @@ class Subscriber(Generic[M]):
             self._logged.add(e.reason)
             log.warning("dropping malformed message on %s (%s): %s", self.key, e.reason, e)
 
+    def publishers(self) -> int:
+        """Distinct publishers seen on this key lately (`PublisherSet`); more than one is
+        a second publisher (or a restarted one); 0 where the source cannot tell."""
+        pubs = getattr(self._source, "publishers", None)
+        n = pubs.count() if pubs is not None else 0
+        self.counters.publishers = n
+        return n
+
     def try_recv(self) -> M | None:
         """The next (fifo) or newest (latest) valid message, or None if there is none."""
         recv = self._source.try_recv
@@ -347,11 +382,13 @@ class ZenohSource:
         self._large = 0  # buffers big enough to travel in shared memory
         self._slot: deque[bytes] = deque(maxlen=1)  # append/popleft are atomic
         self._latest = mode == "latest"
+        self.publishers = PublisherSet()
         handler: Any = self._on_sample if self._latest else zenoh.handlers.FifoChannel(depth)
         self._sub = session.declare_subscriber(key, handler)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """zenoh's callback thread: keep the buffer if it passes `check`."""
+        self.publishers.see(sample)
         data = self._bytes(sample.payload)
         check = self.check
         if check is None or check(data):
@@ -374,7 +411,10 @@ class ZenohSource:
             except IndexError:
                 return None
         sample = self._sub.try_recv()
-        return None if sample is None else self._bytes(sample.payload)
+        if sample is None:
+            return None
+        self.publishers.see(sample)
+        return self._bytes(sample.payload)
 
     def close(self) -> None:
         self._sub.undeclare()
@@ -400,6 +440,7 @@ class RawSubscriber:
         remote_only: bool = False,
     ) -> None:  # fmt: skip
         self.prefix = f"htd/{robot}/"
+        self.publishers: dict[str, PublisherSet] = {}  # by key suffix
         origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
         self._sub = session.declare_subscriber(
             key_expr, zenoh.handlers.FifoChannel(depth), allowed_origin=origin
@@ -409,8 +450,12 @@ class RawSubscriber:
         sample = self._sub.try_recv()
         if sample is None:
             return None
-        key = str(sample.key_expr)
-        return key.removeprefix(self.prefix), sample.payload.to_bytes()
+        key = str(sample.key_expr).removeprefix(self.prefix)
+        pubs = self.publishers.get(key)
+        if pubs is None:
+            pubs = self.publishers[key] = PublisherSet()
+        pubs.see(sample)
+        return key, sample.payload.to_bytes()
 
     def close(self) -> None:
         self._sub.undeclare()
@@ -438,7 +483,12 @@ class ZenohBus:
     def publisher(self, topic: Topic) -> Publisher[Any]:
         key = key_of(self.cfg.robot, topic)
         pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-        return Publisher(key, topic, pub.put, pub.undeclare)
+        info = zenoh.SourceInfo(pub.id, 0)  # who sent it: a second publisher is seen
+
+        def send(buf: bytes | bytearray) -> None:
+            pub.put(buf, source_info=info)
+
+        return Publisher(key, topic, send, pub.undeclare)
 
     def subscriber(
         self, topic: Topic, mode: Literal["latest", "fifo"] = "latest", depth: int = 256

@@ -153,8 +153,15 @@ class Service(Generic[C]):
         the base then subscribes to `episode` and calls it."""
 
     def detail(self) -> str:
-        """Free text for `htd ps` (default: the stale inputs)."""
-        return ("stale: " + ",".join(self._stale_now)) if self._stale_now else ""
+        """Free text for `htd ps` (default: the stale inputs, and inputs with more than
+        one publisher lately)."""
+        parts = [("stale: " + ",".join(self._stale_now))] if self._stale_now else []
+        several = [
+            f"{i.sub.topic.suffix}({n})" for i in self.inputs if (n := i.sub.publishers()) > 1
+        ]
+        if several:
+            parts.append("SEVERAL PUBLISHERS: " + ",".join(several))
+        return " ".join(parts)
 
     def bus_counters(self) -> tuple[int, int]:
         """(malformed buffers dropped, messages lost) for `htd ps`; by default summed over

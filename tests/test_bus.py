@@ -150,3 +150,30 @@ def test_zenoh_raw_put_without_buffer_protocol_is_what_we_assume() -> None:
     except TypeError:
         has_buffer = False
     assert not has_buffer
+
+
+def test_a_second_publisher_on_a_key_is_seen(procs, rendezvous) -> None:
+    """#20: every bus publisher sends its zenoh entity id as source info; a reader (latest,
+    fifo, raw) counts the distinct publishers of a key, so a second one shows."""
+    procs.append(subprocess.Popen([sys.executable, "-c", PUBLISHER, rendezvous], cwd=ROOT))
+    with (
+        ZenohBus(BusConfig(rendezvous=rendezvous)) as a,
+        ZenohBus(BusConfig(rendezvous=rendezvous)) as b,
+    ):
+        latest, fifo = b.subscriber(CMD_BODY), b.subscriber(CMD_BODY, mode="fifo")
+        raw = b.raw_subscriber(key_of("g1", CMD_BODY))
+
+        def drain() -> None:
+            latest.try_recv()
+            while fifo.try_recv() is not None or raw.try_recv() is not None:
+                pass
+
+        assert wait_for(lambda: drain() or fifo.publishers() == 1, timeout=20)
+        assert latest.publishers() == 1 and raw.publishers["cmd/body"].count() == 1
+        second = a.publisher(CMD_BODY)
+        for _ in range(30):
+            second.put(BodyCommand(height=0.9), sim_ns=0)
+            time.sleep(0.01)
+            drain()
+        assert fifo.publishers() == 2 and latest.publishers() == 2
+        assert raw.publishers["cmd/body"].count() == 2

@@ -167,3 +167,15 @@ def test_a_loaned_message_is_published_and_a_received_one_forwarded_unchanged() 
         relay_out.forward(BodyCommand(height=0.1))  # built here, never received
     with pytest.raises(ValueError, match="received BodyCommand"):
         relay_out.forward(LowerTarget.decode(LowerTarget().encode()))  # another type
+
+
+def test_detail_names_an_input_with_several_publishers() -> None:
+    svc, _ = make()
+    assert "SEVERAL" not in svc.detail()
+
+    class Two:
+        def count(self) -> int:
+            return 2
+
+    svc.cmd.sub._source.publishers = Two()  # type: ignore[attr-defined]
+    assert "SEVERAL PUBLISHERS: cmd/body(2)" in svc.detail()

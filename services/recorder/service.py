@@ -17,6 +17,7 @@ from typing import Literal, Protocol
 
 import zenoh
 
+from common.bus import PublisherSet
 from common.config import ConfigError
 from common.service import Service, ServiceConfig
 
@@ -114,7 +115,10 @@ class RecorderService(Service[RecorderConfig]):
         self.sub.close()
 
     def detail(self) -> str:
-        return self.recorder.detail()
+        pubs: dict[str, PublisherSet] = getattr(self.sub, "publishers", {})
+        several = [f"{k}({n})" for k, p in sorted(pubs.items()) if (n := p.count()) > 1]
+        note = (" SEVERAL PUBLISHERS: " + ",".join(several)) if several else ""
+        return self.recorder.detail() + note
 
     def bus_counters(self) -> tuple[int, int]:
         """Malformed buffers and sequence gaps over everything recorded (its one raw
