@@ -194,6 +194,9 @@ class Topic(NamedTuple):
 
 CLOCK: Final = Topic("clock", Clock)
 EPISODE: Final = Topic("episode", EpisodeEvent)
+#: the running episode's start event again (its stamp: the start's sim time), about once a
+#: sim second and while lockstep is paused: for a service that (re)joins mid-episode
+EPISODE_CURRENT: Final = Topic("episode/current", EpisodeEvent)
 SIM_RESET: Final = Topic("sim/reset", ResetRequest)
 SIM_TASK: Final = Topic("sim/task", TaskState)
 JOINTS: Final = Topic("state/joints", JointState)

@@ -89,3 +89,32 @@ def test_the_scripted_operator_inserts_the_block_on_seed_0_in_the_harness() -> N
         h.close()
     assert r.success and r.reason == "done", (r.score, r.best_score, r.reason)
     assert r.t_end < h.episode_s
+
+
+def test_a_restarted_teleop_joins_the_episode_under_way() -> None:
+    """#20: teleop started mid-episode (it missed the start event) takes the running
+    episode from `episode/current`: the operator is reset to its seed and timed from the
+    episode's start, as the one that was killed was; a later start event still wins."""
+    from common.bus import BusConfig
+    from common.membus import MemBus
+    from common.service import Tick
+    from services.teleop.service import TeleopConfig, TeleopService
+
+    def started(seed: int, episode: int) -> m.EpisodeEvent:
+        return m.EpisodeEvent(event=0, task=b"insert_t", seed=seed, episode=episode)
+
+    bus = MemBus()
+    svc = TeleopService(TeleopConfig(clock="lockstep", bus=BusConfig(rendezvous="")), bus)
+    svc.setup()
+    seeds: list[int] = []
+    reset = svc.operator.reset
+    svc.operator.reset = lambda seed: (seeds.append(seed), reset(seed))[1]  # type: ignore[method-assign]
+    svc.run_tick(Tick(0, 2_000_000_000, 0, 400), None)
+    assert (svc.episode, svc.t0_ns) == (-1, None)  # no episode known
+    bus.publisher(m.EPISODE_CURRENT).put(started(7, 3), sim_ns=1_000_000_000)
+    svc.run_tick(Tick(1, 2_000_000_000, 0, 400), None)
+    assert (svc.episode, svc.t0_ns, seeds) == (3, 1_000_000_000, [7])
+    bus.publisher(m.EPISODE).put(started(8, 4), sim_ns=3_000_000_000)
+    bus.publisher(m.EPISODE_CURRENT).put(started(7, 3), sim_ns=1_000_000_000)  # a stale one
+    svc.run_tick(Tick(2, 3_000_000_000, 0, 600), None)
+    assert (svc.episode, svc.t0_ns, seeds) == (4, 3_000_000_000, [7, 8])

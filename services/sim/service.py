@@ -123,6 +123,7 @@ class SimService(Service[SimConfig]):
         self.paused: tuple[int, str, float] | None = None
         self.pauses = 0
         self._attempted = -1  # the last step sim_step published (a repeat while paused)
+        self._start: tuple[m.EpisodeEvent, int] | None = None  # the running episode's start
 
     @property
     def done(self) -> bool:
@@ -194,6 +195,8 @@ class SimService(Service[SimConfig]):
             self._publish_state(self.physics.state(), sim_ns)
         if self.cfg.cameras and self.camera_sched.is_tick(s):
             self._publish_cameras(sim_ns)
+        if self._start is not None and (repeat or s % self.cfg.physics_hz == 0):
+            self.publish(m.EPISODE_CURRENT, *self._start)  # for a service that rejoins
         if self.driver is not None:
             res = self.driver.tick(s)
             for name in res.missing:
@@ -329,6 +332,7 @@ class SimService(Service[SimConfig]):
             reason=reason.encode(),
         )
         self.publish(m.EPISODE, ev, self.step_index * PHYSICS_STEP_NS)
+        self._start = (ev, self.step_index * PHYSICS_STEP_NS) if event == 0 else None
 
     # -- publishing -------------------------------------------------------------------------
 

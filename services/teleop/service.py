@@ -105,6 +105,7 @@ class TeleopService(Service[TeleopConfig]):
         self.base = self.input(m.BASE, deadline_s=0.1, sync_hz=sync)
         self.task = self.input(m.SIM_TASK, deadline_s=0.1)
         self.events = self.bus.subscriber(m.EPISODE, mode="fifo")
+        self.current = self.bus.subscriber(m.EPISODE_CURRENT)  # to rejoin mid-episode
         self.t0_ns: int | None = None
         self.episode = -1
         self.sent = 0
@@ -124,11 +125,18 @@ class TeleopService(Service[TeleopConfig]):
             f"invalid={self.invalid} done={self.operator.done()} {super().detail()}"
         ).strip()
 
+    def _begin(self, ev: m.EpisodeEvent) -> None:
+        self.operator.reset(int(ev.seed))
+        self.t0_ns, self.episode = ev.sim_ns, int(ev.episode)
+
     def step(self, tick: Tick) -> None:
         while (ev := self.events.try_recv()) is not None:
             if int(ev.event) == 0:
-                self.operator.reset(int(ev.seed))
-                self.t0_ns, self.episode = ev.sim_ns, int(ev.episode)
+                self._begin(ev)
+        cur = self.current.try_recv()
+        if cur is not None and self.t0_ns is None and int(cur.episode) > self.episode:
+            log.info("joining episode %d (seed %d) under way", int(cur.episode), int(cur.seed))
+            self._begin(cur)  # (re)started mid-episode: the operator from the episode state
         if self.t0_ns is None:
             return  # no episode yet
         latest = {"state/base": self.base.msg, "sim/task": self.task.msg}
