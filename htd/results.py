@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import fcntl
 import json
 import platform
 import queue
@@ -73,7 +74,12 @@ class State:
         self._lock = threading.Lock()  # training jobs run in parallel (--jobs)
 
     def add(self, stage: str, cmd: list[str], seconds: float) -> None:
-        with self._lock:
+        """Append one command's wall time; the file is re-read under a lock first, so two
+        `htd results` runs on one folder (e.g. other presets, other stages) keep both."""
+        with self._lock, (self.path.parent / ".state.lock").open("w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            if self.path.exists():
+                self.data = json.loads(self.path.read_text())
             runs = self.data.setdefault(stage, [])
             runs.append({"cmd": " ".join(cmd), "wall_s": round(seconds, 1)})
             tmp = self.path.with_suffix(".tmp")

@@ -513,3 +513,15 @@ def test_select_runs_each_checkpoint_on_the_eval_jobs_in_process(
     calls.clear()
     assert _results(base) == 0
     assert "--jobs" not in calls[0] and "--in-process" not in calls[0]
+
+
+def test_two_runs_on_one_folder_keep_each_others_wall_times(tmp_path: Path) -> None:
+    """State.add re-reads state.json under a lock: a second `htd results` on the folder
+    (other presets or stages) does not overwrite the first one's entries."""
+    a, b = results.State(tmp_path), results.State(tmp_path)  # both loaded an empty state
+    a.add("train/htd", ["htd", "train"], 10.0)
+    b.add("select/act", ["htd", "eval"], 5.0)
+    a.add("eval/htd", ["htd", "eval"], 2.0)
+    data = json.loads((tmp_path / "state.json").read_text())
+    assert set(data) == {"train/htd", "select/act", "eval/htd"}
+    assert results.State(tmp_path).wall_s("select/act") == 5.0
