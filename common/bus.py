@@ -28,6 +28,7 @@ import time
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Generic, Literal, Protocol, TypeVar
 
 import zenoh
@@ -50,19 +51,21 @@ _HOST = re.compile(
 )  # noqa: E501
 
 
-def endpoint_error(ep: str) -> str:
+def endpoint_error(ep: str, tls: bool = False) -> str:
     """Why zenoh could never use the locator `ep` ("" if it looks usable): PROTO/HOST:PORT
     with a real IP address (v6 in brackets) or host name and a port in 0..65535, or
-    unixsock-stream/PATH. tls and quic need certificate settings this config lacks."""
+    unixsock-stream/PATH. tls needs the secure profile (`tls`: it is on); quic is not
+    supported."""
     proto, sep, addr = ep.partition("/")
     if not sep or proto not in ("tcp", "udp", "quic", "tls", "unixsock-stream"):
         return (f"bad endpoint {ep!r}; expected PROTO/ADDRESS with PROTO one of tcp, udp, "
                 "quic, tls, unixsock-stream (e.g. tcp/127.0.0.1:7447)")  # fmt: skip
     if proto == "unixsock-stream":
         return "" if addr else f"endpoint {ep!r} has no socket path"
-    if proto in ("tls", "quic"):
-        return (f"endpoint {ep!r}: {proto} needs certificates, which this bus config has no "
-                "settings for; use tcp (loopback or a trusted network)")  # fmt: skip
+    if proto == "quic" or (proto == "tls" and not tls):
+        return (f"endpoint {ep!r}: {proto} needs certificates; use tcp (loopback or a "
+                "trusted network), or bus.security = 'mtls' (TLS on every link, tcp/ "
+                "endpoints become tls/)")  # fmt: skip
     host, sep, port = addr.rpartition(":")
     if not sep:
         return f"endpoint {ep!r} has no port"
@@ -109,6 +112,11 @@ class BusConfig:
     lease_ms: int = 1000  # a hung peer's liveliness token drops after this
     rt_heap: bool = True  # keep freed heap and serve large blocks from it (common.rtmem)
     listen_any: bool = False  # allow listening on a non-loopback address (the network)
+    # "mtls": TLS with client certificates on every link, and zenoh access control from
+    # common.security.OWNERS (who may publish what); shared memory off (common/security.py)
+    security: Literal["none", "mtls"] = "none"
+    pki: str = ""  # certificate folder (`htd certs init`); "" = $HTD_PKI or ~/.config/htd/pki
+    identity: str = ""  # certificate name; "" = the service's name, or "operator" for tools
 
     def __post_init__(self) -> None:
         if not self.robot or "/" in self.robot or "*" in self.robot:
@@ -119,19 +127,21 @@ class BusConfig:
             ("listen", self.listen),
         ):
             for ep in eps:
-                why = endpoint_error(ep)
+                why = endpoint_error(ep, tls=self.security == "mtls")
                 if why:
                     raise ConfigError(f"bus.{key}: {why}")
         listened = (*((self.rendezvous,) if self.rendezvous and self.mode == "peer" else ()),
                     *self.listen)  # fmt: skip
         exposed = [ep for ep in listened if not loopback(ep)]
+        if self.security not in ("none", "mtls"):
+            raise ConfigError(f"bus.security: {self.security!r}; valid: 'none', 'mtls'")
         if exposed and not self.listen_any:
             raise ConfigError(
                 f"bus: {', '.join(exposed)} listens beyond this machine (anyone who reaches it "
                 "can command the robot); set bus.listen_any = true to allow it, or use a "
                 "loopback address such as tcp/127.0.0.1:7447"
             )
-        if exposed:
+        if exposed and self.security == "none":
             log.warning("bus: listening beyond this machine on %s (bus.listen_any): nothing "
                         "authenticates peers there", ", ".join(exposed))  # fmt: skip
         if self.mode == "client" and not (self.connect or self.rendezvous):
@@ -140,6 +150,32 @@ class BusConfig:
             raise ConfigError(f"bus.lease_ms: {self.lease_ms} is below the minimum 100")
 
     def zenoh_config(self) -> zenoh.Config:
+        c = self._zenoh_config()
+        if self.security == "mtls":
+            self._secure(c)
+        return c
+
+    def _secure(self, c: zenoh.Config) -> None:
+        """TLS only, client certificates demanded, access control (common/security.py)."""
+        from .security import OPERATOR, access_control, default_pki, tls_files
+
+        ident = self.identity or OPERATOR
+        pki = Path(self.pki).expanduser() if self.pki else default_pki()
+        f = tls_files(pki, ident)
+        c.insert_json5("transport/link/protocols", json.dumps(["tls"]))
+        tls = {"root_ca_certificate": f["ca"], "enable_mtls": True, "verify_name_on_connect": True,
+               "listen_certificate": f["cert"], "listen_private_key": f["key"],
+               "connect_certificate": f["cert"], "connect_private_key": f["key"]}  # fmt: skip
+        c.insert_json5("transport/link/tls", json.dumps(tls))
+        c.insert_json5("transport/shared_memory/enabled", "false")
+        c.insert_json5("access_control", json.dumps(access_control(self.robot)))
+
+    def _tls(self, eps: list[str]) -> list[str]:
+        if self.security != "mtls":
+            return eps
+        return ["tls/" + e.removeprefix("tcp/") if e.startswith("tcp/") else e for e in eps]
+
+    def _zenoh_config(self) -> zenoh.Config:
         c = zenoh.Config()
         c.insert_json5("mode", json.dumps(self.mode))
         c.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
@@ -155,6 +191,7 @@ class BusConfig:
         retry = json.dumps(
             {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
         )
+        listen, connect = self._tls(listen), self._tls(connect)
         if self.mode == "peer":
             c.insert_json5("listen/endpoints", json.dumps(listen))
             c.insert_json5("listen/exit_on_failure", "false")

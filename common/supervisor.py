@@ -96,8 +96,10 @@ class Profile:
         """The config a service gets: the profile's clock and bus, then its own keys."""
         from .config import to_dict
 
-        base = {"clock": self.clock, "bus": to_dict(self.bus)}
-        return merge(base, spec.config)
+        bus = to_dict(self.bus)
+        if self.bus.security != "none" and not self.bus.identity:
+            bus["identity"] = spec.name  # its certificate: the service's name
+        return merge({"clock": self.clock, "bus": bus}, spec.config)
 
 
 #: the profile's own keys (`--set KEY=...` without a service name), which no service may be
