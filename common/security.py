@@ -50,7 +50,7 @@ OWNERS: Final[dict[str, tuple[str, ...]]] = {
     "policy/load": ("operator",),
     "sim/reset": ("operator",),
     "demo/chatter": ("talker",),
-    "bench/**": ("operator",),
+    "bench/**": ("operator", "listener"),  # htd bench bus: the pinger and the echo
 }
 
 #: the identities `htd certs init` makes by default: the profiles' service names and the

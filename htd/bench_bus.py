@@ -72,9 +72,21 @@ def _spin(sub: Any) -> Any:
         os.sched_yield()
 
 
-def echo(rendezvous: str) -> None:
+def _cfg(rendezvous: str, security: str, pki: str, identity: str) -> BusConfig:
+    """Plain, or the secure profile (the echo as `listener`, the pinger as `operator`:
+    identities that own bench/** in common.security.OWNERS)."""
+    if security == "none":
+        return BusConfig(rendezvous=rendezvous)
+    return BusConfig(rendezvous=rendezvous, security=security, pki=pki, identity=identity)  # type: ignore[arg-type]
+
+
+def _echo_name(security: str) -> str:
+    return "bench-echo" if security == "none" else "listener"  # a token under its own name
+
+
+def echo(rendezvous: str, security: str = "none", pki: str = "") -> None:
     """The echo process: answers raw pings with their bytes and HTD pings with the message."""
-    cfg = BusConfig(rendezvous=rendezvous)
+    cfg = _cfg(rendezvous, security, pki, "listener")
     with ZenohBus(cfg) as bus:
         block = zenoh.CongestionControl.BLOCK
         raw_pubs = {
@@ -100,7 +112,7 @@ def echo(rendezvous: str) -> None:
             )
             for _, t, _ in CASES
         ]
-        bus.declare_token("bench-echo")
+        bus.declare_token(_echo_name(security))
         while True:
             os.sched_yield()
             for n, raw_sub in raw_subs.items():
@@ -139,21 +151,26 @@ def _htd_block(pub: Any, sub: Any, msg: Message, n: int) -> list[float]:
     return out
 
 
-def run(round_trips: int = 2000, warmup: int = 200) -> dict[str, Any]:
+def run(
+    round_trips: int = 2000, warmup: int = 200, security: str = "none", pki: str = ""
+) -> dict[str, Any]:
     rendezvous = f"tcp/127.0.0.1:{free_port()}"
-    child = subprocess.Popen([sys.executable, "-m", "htd.bench_bus", rendezvous])
+    cfg = _cfg(rendezvous, security, pki, "operator")
+    cfg.zenoh_config()  # a missing certificate is a config error before the echo starts
+    child = subprocess.Popen([sys.executable, "-m", "htd.bench_bus", rendezvous, security, pki])
     try:
-        return _ping(BusConfig(rendezvous=rendezvous), round_trips, warmup)
+        out = _ping(cfg, round_trips, warmup, _echo_name(security))
+        return {**out, "security": security}
     finally:
         child.kill()
         child.wait()
 
 
-def _ping(cfg: BusConfig, round_trips: int, warmup: int) -> dict[str, Any]:
+def _ping(cfg: BusConfig, round_trips: int, warmup: int, echo_name: str) -> dict[str, Any]:
     results = []
     with ZenohBus(cfg) as bus:
         deadline = time.monotonic() + 20
-        while "bench-echo" not in bus.alive(timeout=0.2):
+        while echo_name not in bus.alive(timeout=0.2):
             if time.monotonic() > deadline:
                 raise RuntimeError("bench echo process did not come up")
         block = zenoh.CongestionControl.BLOCK
@@ -211,11 +228,15 @@ def _ping(cfg: BusConfig, round_trips: int, warmup: int) -> dict[str, Any]:
 
 def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--round-trips", type=int, default=2000, help="per payload size")
+    p.add_argument("--security", choices=("none", "mtls"), default="none",
+                   help="bus profile; mtls: TLS, client certificates, ACL, no shm")  # fmt: skip
+    p.add_argument("--pki", default="", help="with --security mtls: the certificate folder "
+                   "(`htd certs init`; default $HTD_PKI or ~/.config/htd/pki)")  # fmt: skip
 
 
 def bench(args: argparse.Namespace) -> dict[str, Any]:
-    return run(args.round_trips)
+    return run(args.round_trips, security=args.security, pki=args.pki)
 
 
-if __name__ == "__main__":  # the echo process `run` starts: python -m htd.bench_bus RENDEZVOUS
-    echo(sys.argv[1])
+if __name__ == "__main__":  # the echo process `run` starts: python -m htd.bench_bus RDV [SEC PKI]
+    echo(*sys.argv[1:4])
