@@ -180,6 +180,9 @@ class Supervisor:
     def __init__(self, profile: Profile) -> None:
         self.profile = profile
         self.children: list[Child] = []
+        #: services that exited, are not restarted, and others require in lockstep: the
+        #: chain cannot go on (the sim waits for them)
+        self.stalled: list[str] = []
         self._stop = False
 
     def _argv(self, spec: ServiceSpec) -> list[str]:
@@ -271,6 +274,8 @@ class Supervisor:
         while the chain stalled)."""
         waiting = [s.name for s in self.profile.service if s.name != c.spec.name
                    and c.spec.name in (self.profile.resolved(s).get("required") or {})]  # fmt: skip
+        if waiting:
+            self.stalled.append(c.spec.name)
         why = (
             (
                 f"; {', '.join(waiting)} require{'s' if len(waiting) == 1 else ''} it in "

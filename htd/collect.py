@@ -167,6 +167,10 @@ def run_episodes(
         if (code := exit_code(sup)) is not None:
             end = RunEnd(sim_code=code)
             break
+        if sup.stalled:  # the lockstep sim waits for it, for ever
+            end = RunEnd(reason=f"{sup.stalled[0]} exited and is not restarted (restart = "
+                         "false): the lockstep chain cannot go on")  # fmt: skip
+            break
         if (ev := events.recv(timeout=0.2)) is not None and (why := see(ev)):
             end = RunEnd(reason=why)
             break
@@ -297,6 +301,8 @@ def collect_main(
         end = run_episodes(prof, events, see, lambda: len(results) >= episodes, stop, timeout_s)
         if end.timed_out:
             print("collect: timed out", file=sys.stderr)
+        if end.reason:
+            print(f"collect: {end.reason}", file=sys.stderr)
         drain(events, see)  # the last events, or the report below misses or misnames one
     code = end.sim_code
     cut = cut_short(started, results, requested)

@@ -150,3 +150,25 @@ def test_a_required_service_down_for_good_is_reported_once(caplog) -> None:  # t
         "policy exited with -9 and is not restarted (restart = false in profile eval)" in lines[0]
     )
     assert "sim requires it in lockstep: the run is stalled" in lines[0]
+    assert sup.stalled == ["policy"]  # what htd eval / htd collect end the run on
+
+
+def test_a_run_ends_when_a_required_service_is_down_for_good(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """The lockstep sim waits for a required service for ever (#20: it never steps on
+    without it), so `run_episodes` ends the run with the reason once the supervisor reports
+    such a service down and not restarted, instead of waiting until a timeout."""
+    import threading
+
+    from common.supervisor import Supervisor
+    from htd import collect
+
+    class Stalled(Supervisor):
+        def up(self, install_signals: bool = True) -> None:
+            self.stalled.append("policy")
+            threading.Event().wait(0.5)
+
+    prof = load_profile("eval", resolve=service_class)
+    monkeypatch.setattr(collect, "Supervisor", Stalled)
+    events = type("E", (), {"recv": lambda self, timeout: None})()
+    end = collect.run_episodes(prof, events, lambda ev: "", lambda: False, threading.Event())
+    assert "policy exited and is not restarted" in end.reason
