@@ -54,6 +54,16 @@ def _matches(expr: str, key: str) -> bool:
     return len(e) == len(k)
 
 
+class _AliveView:
+    """`AliveWatcher.poll` of the in-memory bus: the tokens declared now."""
+
+    def __init__(self, bus: MemBus) -> None:
+        self._bus = bus
+
+    def poll(self) -> set[str]:
+        return set(self._bus.tokens)
+
+
 class MemBus:
     """Same interface as ZenohBus, in one process."""
 
@@ -106,6 +116,9 @@ class MemBus:
 
     def alive(self, timeout: float = 0.0) -> set[str]:
         return set(self.tokens)
+
+    def watch_alive(self) -> _AliveView:
+        return _AliveView(self)
 
     def close(self) -> None:
         self.tokens.clear()

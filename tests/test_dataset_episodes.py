@@ -283,11 +283,12 @@ def test_a_file_the_recorder_never_closed_is_judged_by_its_events(tmp_path: Path
         return path
 
     got = {why: _complete(events_only(why, "start", why)) for why in
-           ("done", "fallen", "timeout", "shutdown", "request")}  # fmt: skip
-    # as the recorder marks them: only the sim's shutdown cuts an episode short (an operator
-    # may end each demonstration with a reset request)
+           ("done", "fallen", "timeout", "shutdown", "request", "fault")}  # fmt: skip
+    # as the recorder marks them: only the sim's shutdown and a fault (a required service
+    # gone, realtime) cut an episode short (an operator may end each demonstration with a
+    # reset request)
     assert got == {"done": True, "fallen": True, "timeout": True, "shutdown": False,
-                   "request": True}  # fmt: skip
+                   "request": True, "fault": False}  # fmt: skip
     assert not _complete(events_only("cut", "start"))
     assert _complete(events_only("plain"))  # no episode events: not an episode recording
 

@@ -226,3 +226,38 @@ def test_lockstep_pauses_without_a_required_controller_and_resumes_when_it_answe
     assert sim.physics.time > t0
     sim.sim_step()
     assert sim.step_index == 4 and sim.paused is not None and sim.pauses == 2
+
+
+def test_realtime_a_required_service_gone_faults_the_episode_and_holds() -> None:
+    """#20, realtime (time cannot stop): a required service whose liveliness goes ends the
+    episode with reason "fault" (recorder and training: cut short), the targets hold and
+    no episode runs until it is back; then a new one starts on the same seed."""
+    bus = MemBus()
+    cfg = SimConfig(clock="realtime", cameras=(), required={"lbc": 50.0}, seed=4,
+                    bus=BusConfig(rendezvous=""))  # fmt: skip
+    sim = SimService(cfg, bus)
+    sim.setup()
+    events = bus.subscriber(m.EPISODE, mode="fifo")
+    sim._start_episode(sim.seed)
+
+    def step(n: int = 1) -> None:
+        for _ in range(n):
+            sim._alive_next = 0.0  # poll liveliness at every step (wall-paced otherwise)
+            sim.sim_step()
+
+    bus.declare_token("lbc")
+    step(3)
+    assert not sim.faulted
+    bus.tokens.discard("lbc")
+    ctrl = sim.physics.data.ctrl.copy()
+    t0 = sim.physics.time
+    step(5)
+    assert sim.faulted == {"lbc"} and sim.faults == 1 and "FAULT: lbc gone" in sim.detail()
+    assert sim.physics.time > t0  # realtime: physics goes on, holding the targets
+    np.testing.assert_array_equal(sim.physics.data.ctrl, ctrl)
+    bus.declare_token("lbc")
+    step(2)
+    assert not sim.faulted
+    got = [(int(e.event), int(e.episode), int(e.seed), text(e.reason))
+           for e in iter(events.try_recv, None)]  # fmt: skip
+    assert got == [(0, 0, 4, ""), (1, 0, 4, "fault"), (0, 1, 4, "")]

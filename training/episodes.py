@@ -174,7 +174,7 @@ def episode_windows(path: str | os.PathLike[str]) -> list[Window]:
 
 #: stop reasons that cut an episode short: the sim's, for the episode it was in when it was
 #: stopped (services.recorder.recorder.SHUTDOWN)
-CUT_SHORT = ("shutdown",)
+CUT_SHORT = ("shutdown", "fault")  # the sim stopped, or a required service went away
 
 
 def episode_events(path: str | os.PathLike[str]) -> dict[str, Any]:

@@ -7,7 +7,7 @@ The service (`service.py`) and `htd record` (`cli.py`) drain a zenoh FIFO into i
 Files (split = "episode"): an `episode` start event opens
 `<out>/<task>_<seed>_<episode>_<UTC time>.mcap`; the stop event is written into it, then
 its metadata, and it is closed; an episode cut short (no stop event before the recorder
-stops, or the sim's "shutdown" stop) is marked `complete = false`. Messages outside an
+stops, or the sim's "shutdown" or "fault" stop) is marked `complete = false`. Messages outside an
 episode are *held* for up to `hold_s` and written at the beginning of the next episode's
 file (before its start event); older ones are dropped and counted (`held_dropped`).
 split = "none": one file for the session, with an `episode` record per episode and, last,
@@ -46,6 +46,7 @@ if TYPE_CHECKING:
 log = logging.getLogger("htd.recorder")
 
 SHUTDOWN = "shutdown"  # the sim's stop reason for the episode it was in when stopped
+FAULT = "fault"  # realtime: a required service went away during the episode
 STOPPED = "recorder stopped"  # the reason recorded for a file the recorder closes on close()
 
 
@@ -321,7 +322,9 @@ class Recorder:
         `broken`: why the window is not one episode (then incomplete, with that reason)."""
         start = self._start[0] if self._start is not None else None
         ev = start if start is not None else stop  # the file is named after the start
-        complete = session or (stop is not None and start is not None and reason != SHUTDOWN)
+        complete = session or (
+            stop is not None and start is not None and reason not in (SHUTDOWN, FAULT)
+        )
         if broken:
             complete, reason = False, f"{broken} (the stop's reason: {reason})"
         meta = {

@@ -58,7 +58,9 @@ class SimConfig(ServiceConfig):
     cameras: tuple[str, ...] = CAMERAS
     width: int = 160
     height: int = 120
-    required: dict[str, float] = field(default_factory=dict)  # lockstep: name -> rate [Hz]
+    # name -> rate [Hz]. Lockstep: the services each step waits for (and pauses without);
+    # realtime: the services whose loss ends the episode "fault" (the rate is not used)
+    required: dict[str, float] = field(default_factory=dict)
     start_timeout_s: float = 180.0  # lockstep: wait this long for the required services
     target_deadline_s: float = 0.1  # older targets count as stale (held, not extrapolated)
     episode_s: float = 60.0
@@ -124,6 +126,17 @@ class SimService(Service[SimConfig]):
         self.pauses = 0
         self._attempted = -1  # the last step sim_step published (a repeat while paused)
         self._start: tuple[m.EpisodeEvent, int] | None = None  # the running episode's start
+        # realtime: required services whose liveliness went away (a crash, or a hang past
+        # bus.lease_ms): the episode ends "fault", targets hold, the next waits for them
+        self.faulted: set[str] = set()
+        self.faults = 0
+        self._alive_seen: set[str] = set()
+        self._alive_next = 0.0
+        self._alive = (
+            self.bus.watch_alive()
+            if self.driver is None and cfg.required and hasattr(self.bus, "watch_alive")
+            else None
+        )
 
     @property
     def done(self) -> bool:
@@ -145,6 +158,7 @@ class SimService(Service[SimConfig]):
             f"rtf={self.rtf:.2f} rejected={rej} clamped={clamp}"
             + (f" missing={miss}" if miss else "")
             + (f" PAUSED at step {self.paused[0]}: {self.paused[1]}" if self.paused else "")
+            + (f" FAULT: {','.join(sorted(self.faulted))} gone; holding" if self.faulted else "")
             + (f" done={self.finished}/{self.cfg.episodes}" if self.done else "")
             + (" " + super().detail()).rstrip()
         )
@@ -210,10 +224,36 @@ class SimService(Service[SimConfig]):
             self._msgs.clock.step[...] = s
             self._msgs.clock.dt_ns[...] = PHYSICS_STEP_NS
             self.publish(m.CLOCK, self._msgs.clock)
+            self._watch_required()
         self._apply_targets()
         healthy = self.physics.step()
         self.step_index += 1
         self._episode_rules(healthy)
+
+    def _watch_required(self, period_s: float = 0.1) -> None:
+        """Realtime, where time cannot stop: a required service that was up and whose
+        liveliness token is gone ends the episode with reason "fault" (training skips it)
+        and the sim holds the last targets (the PD hold) without starting a new episode
+        until every faulted service is back; then a new episode starts on the same seed."""
+        now = time.monotonic()
+        if self._alive is None or now < self._alive_next:
+            return
+        self._alive_next = now + period_s
+        alive = self._alive.poll()
+        self._alive_seen |= alive
+        gone = {n for n in self.cfg.required if n in self._alive_seen and n not in alive}
+        if gone and not self.faulted:
+            self.faulted = gone
+            self.faults += 1
+            log.error("required %s gone (realtime): episode %d ends 'fault'; holding the "
+                      "last targets until back", ", ".join(sorted(gone)), self.episode)  # fmt: skip
+            if self._start is not None:
+                self._end_episode("fault")
+        elif self.faulted and not (self.faulted - alive):
+            log.info("%s back: a new episode on seed %d", ", ".join(sorted(self.faulted)),
+                     self.seed)  # fmt: skip
+            self.faulted = set()
+            self._start_episode(self.seed)
 
     def _pause(self, res: TickResult) -> None:
         gone = set(res.gone)
@@ -262,7 +302,7 @@ class SimService(Service[SimConfig]):
     # -- episodes ---------------------------------------------------------------------------
 
     def _episode_rules(self, healthy: bool) -> None:
-        if self.done:
+        if self.done or self.faulted:
             return
         while (req := self.reset_in.try_recv()) is not None:
             task = text(req.task)
