@@ -172,6 +172,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     check_task(args.task)
     for ckpt in ([args.checkpoint] if args.checkpoint else []) + list(args.compare or []):
         check_checkpoint(ckpt)
+    if args.operator and args.task != "insert_t":
+        raise ConfigError(f"--operator: a scripted operator exists for insert_t, not {args.task}")
     return int(
         eval_main(
             task=args.task,
@@ -186,6 +188,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             timeout_s=args.timeout,
             in_process=args.in_process,
             jobs=args.jobs,
+            operator=args.operator,
         )
     )
 
@@ -301,6 +304,8 @@ def _add_commands(sub: Any, command: str | None) -> None:
     p.add_argument(
         "--jobs", type=int, default=1, help="with --in-process: worker processes (seed runs)"
     )
+    p.add_argument("--operator", action="store_true",
+                   help="the scripted operator in the policy's place")  # fmt: skip
     add_bus_args(p)
     p.set_defaults(func=cmd_eval)
 

@@ -52,6 +52,10 @@ def eval_seeds(episodes: int, seeds: list[int] | None = None) -> list[int]:
     return list(range(EVAL_SEED0, EVAL_SEED0 + episodes))
 
 
+#: the "checkpoint" name of `htd eval --operator` (the scripted operator, no policy)
+OPERATOR = "scripted-operator"
+
+
 def build_eval_profile(
     task: str,
     checkpoint: str,
@@ -233,11 +237,16 @@ def eval_main(
     timeout_s: float | None = None,
     in_process: bool = False,
     jobs: int = 1,
+    operator: bool = False,
 ) -> int:
     """Evaluate `checkpoint` (or each of `compare`, and `checkpoint` first if given) on the
     same seeds. Prints one JSON object (or a table); 0 if every episode ran. `in_process`:
     the same services in one process (htd/eval_inproc.py), on `jobs` worker processes."""
     ckpts = ([checkpoint] if checkpoint else []) + list(compare or [])
+    if operator:  # the scripted operator in the policy's place (profile operator.toml)
+        if ckpts:
+            raise ConfigError("--operator: evaluates the scripted operator; drop --checkpoint")
+        ckpts, profile = [OPERATOR], ("operator" if profile == "eval" else profile)
     if not ckpts:
         raise ConfigError("--checkpoint or --compare: name at least one checkpoint")
     if jobs < 1:

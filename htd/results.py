@@ -410,6 +410,26 @@ def _ends(per_episode: list[dict[str, Any]]) -> str:
     return ", ".join(parts) or "–"
 
 
+def evaluate_operator(args: argparse.Namespace, out: Path, state: State) -> None:
+    """The scripted operator (the demonstrator) on the test seeds, as `htd eval --operator`
+    (OUT/eval/operator.json; rerun only for seeds it lacks): the reference beside every
+    model's success (insert_t only, the task with a scripted operator)."""
+    from htd.eval import eval_seeds
+
+    if args.task != "insert_t":
+        return
+    dest = out / "eval" / "operator.json"
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    seeds = eval_seeds(args.eval_episodes)
+    have = _read_eval(dest, {"task": args.task}, set_aside=False)
+    if have is not None and {e["seed"] for e in have["per_episode"]} >= set(seeds):
+        return
+    inproc = ["--in-process", "--jobs", str(args.eval_jobs)] if args.in_process else []
+    cmd = htd("eval", "--task", args.task, "--operator", *inproc, "--episodes",
+              str(len(seeds)), "--seeds", *map(str, seeds), "--json", *bus_args(args))  # fmt: skip
+    _run(state, "eval/operator", cmd, stdout=dest)
+
+
 def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]) -> str:
     from htd.eval import eval_seeds, summarize
 
@@ -442,6 +462,16 @@ def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]
             f"| {step}{'' if step == now else f' (run now at {now})'} "
             f"| {_ends(s['per_episode'])} |"
         )
+    op_path = out / "eval" / "operator.json"
+    if op_path.exists():
+        op = [e for e in json.loads(op_path.read_text()).get("per_episode", [])
+              if e.get("seed") in want]  # fmt: skip
+        if op:
+            so = summarize(args.task, "scripted-operator", op)
+            ends = _ends(so["per_episode"])
+            rows.append(f"| the scripted operator, the demonstrator (reference) "
+                        f"| {so['success_rate']:.2f} | {so['score_mean']:.3f} ± "
+                        f"{so['score_sem']:.3f} | – | – | {ends} |")  # fmt: skip
     lines = [
         "# Results: the paper's comparison in simulation (insert_t)",
         "",
@@ -671,6 +701,7 @@ def main(args: argparse.Namespace) -> int:
             slots.put(i)
         _in_parallel(args.eval_jobs,
                      [(evaluate, (args, out, state, p, slots)) for p in args.presets])  # fmt: skip
+        evaluate_operator(args, out, state)
     if "report" in args.stages:
         from htd.plots import curves_png, dream_png
 
