@@ -21,7 +21,9 @@ evaluation per seed):
    seeds are disjoint from collection seeds), one OUT/eval/P.json each. Seeds already in
    P.json are not run again and new ones are merged in; a P.json made at another training
    step, task or `--eval-set` is moved aside (P.step_N.json, P.other.json) first;
-5. report: the table (success rate, score ± SEM, the paper's real-robot success next to
+5. operator: `htd eval --operator` on the same held-out seeds (OUT/eval/operator.json):
+   the scripted operator's own success there, the reference row of the table;
+6. report: the table (success rate, score ± SEM, the paper's real-robot success next to
    it) with the commands, data size, steps and wall times, written to `--doc`.
 
 Wall times and commands are kept in OUT/state.json.
@@ -170,7 +172,7 @@ def eval_link(run: Path) -> str:
     return "selected" if (run / "selected").exists() else "latest"
 
 
-STAGES = ("collect", "train", "select", "eval", "report")
+STAGES = ("collect", "train", "select", "eval", "operator", "report")
 
 #: validation seeds of the select stage: evaluation seeds (>= EVAL_SEED0), never test seeds
 VAL_SEED0 = 1_500_000
@@ -701,6 +703,7 @@ def main(args: argparse.Namespace) -> int:
             slots.put(i)
         _in_parallel(args.eval_jobs,
                      [(evaluate, (args, out, state, p, slots)) for p in args.presets])  # fmt: skip
+    if "operator" in args.stages:
         evaluate_operator(args, out, state)
     if "report" in args.stages:
         from htd.plots import curves_png, dream_png

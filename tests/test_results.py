@@ -48,8 +48,13 @@ FAKE_ANALYSIS = {"samples": 64, "val_episodes": 2, "horizon": 3, "force_mae": [0
                  "latent_cosine_mean": 0.8}  # fmt: skip
 
 
-def _fake_run(calls: list[list[str]], logs: list[Path] | None = None) -> Any:
+def _fake_run(
+    calls: list[list[str]], logs: list[Path] | None = None, ops: list[list[str]] | None = None
+) -> Any:
+    """A fake `_run` that records the commands: `htd eval --operator` (the operator stage)
+    in `ops`, every other one in `calls`."""
     logs = [] if logs is None else logs
+    ops = [] if ops is None else ops
 
     def run(
         state: results.State,
@@ -58,7 +63,7 @@ def _fake_run(calls: list[list[str]], logs: list[Path] | None = None) -> Any:
         stdout: Path | None = None,
         log: Path | None = None,
     ) -> None:
-        calls.append(cmd[3:])
+        (ops if "--operator" in cmd else calls).append(cmd[3:])
         if log is not None:
             logs.append(log)
         state.add(stage, ["htd", *cmd[3:]], 1.5)
@@ -90,13 +95,15 @@ def test_stages_resume_where_their_outputs_stop(tmp_path: Path, monkeypatch: Any
     (done / "step_0000080").mkdir(parents=True)
     (done / "latest").symlink_to("step_0000080")  # fully trained
     calls: list[list[str]] = []
-    monkeypatch.setattr(results, "_run", _fake_run(calls))
+    ops: list[list[str]] = []
+    monkeypatch.setattr(results, "_run", _fake_run(calls, ops=ops))
     monkeypatch.setattr(results, "data_summary", lambda rec: {
         "episodes": 5, "successes": 4, "sim_seconds": 60.0})  # fmt: skip
     doc = tmp_path / "results.md"
     argv = ["--out", str(out), "--demos", "5", "--steps", "80", "--eval-episodes", "2",
             "--presets", "act", "htd", "--doc", str(doc)]  # fmt: skip
     assert _results(argv) == 0
+    assert len(ops) == 1  # the scripted operator on the same seeds, once
     collect, train, *evals, analyze = calls
     assert analyze[:2] == ["train", "analyze"] and "runs/htd/latest" in analyze[3]
     assert collect[:2] == ["collect", "--task"] and collect[collect.index("--episodes") + 1] == "2"
