@@ -537,33 +537,22 @@ def test_two_runs_on_one_folder_keep_each_others_wall_times(tmp_path: Path) -> N
 def test_the_scripted_operator_is_evaluated_on_the_test_seeds_and_reported(
     tmp_path: Path, monkeypatch: Any
 ) -> None:
-    """The eval stage also runs `htd eval --operator` on the same held-out seeds (once:
+    """The operator stage runs `htd eval --operator` on the same held-out seeds (once:
     a rerun with the file in place runs nothing), and the table has its row."""
     out = tmp_path / "res"
     calls: list[list[str]] = []
-
-    def run_cmd(state: results.State, stage: str, cmd: list[str], stdout: Path | None = None,
-                log: Path | None = None) -> None:  # fmt: skip
-        args = cmd[3:]
-        calls.append(args)
-        state.add(stage, ["htd", *args], 1.0)
-        assert stdout is not None
-        seeds = [int(a) for a in args[args.index("--seeds") + 1 : args.index("--json")]]
-        eps = [{"seed": s, "reason": "done", "success": i != 1, "score": 1.0 if i != 1 else 0.2,
-                "duration_s": 9.0} for i, s in enumerate(seeds)]  # fmt: skip
-        stdout.write_text(json.dumps(summarize("insert_t", "scripted-operator", eps)))
-
-    monkeypatch.setattr(results, "_run", run_cmd)
+    ops: list[list[str]] = []
+    monkeypatch.setattr(results, "_run", _fake_run(calls, ops=ops))  # seed 1000000 fails
     monkeypatch.setattr(results, "data_summary", lambda rec: {
         "episodes": 5, "successes": 4, "sim_seconds": 60.0})  # fmt: skip
     argv = ["--out", str(out), "--presets", "htd", "--eval-episodes", "3", "--in-process",
             "--stages", "report", "--doc", str(tmp_path / "r.md")]  # fmt: skip
     results.evaluate_operator(parse_args(["results", *argv]), out, results.State(out))
-    (op,) = calls
+    (op,) = ops
     assert op[:3] == ["eval", "--task", "insert_t"] and "--operator" in op
     assert op[op.index("--seeds") + 1 : op.index("--json")] == ["1000000", "1000001", "1000002"]
     results.evaluate_operator(parse_args(["results", *argv]), out, results.State(out))
-    assert len(calls) == 1  # in place: nothing run again
+    assert len(ops) == 1  # in place: nothing run again
     assert _results(argv) == 0
     row = next(line for line in (tmp_path / "r.md").read_text().splitlines()
                if "scripted operator" in line)  # fmt: skip
