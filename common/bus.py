@@ -239,14 +239,14 @@ class PublisherSet:
     a new one: it shows as a second one until the old id ages out)."""
 
     def __init__(self) -> None:
-        self._last: dict[tuple[str, int], float] = {}
+        self._last: dict[tuple[Any, int], float] = {}  # (ZenohId, entity id) -> last seen
 
     def see(self, sample: zenoh.Sample) -> None:
         info = sample.source_info
         if info is None:  # not from a bus publisher (e.g. a raw zenoh put)
             return
         sid = info.source_id
-        ident = (str(sid.zid), sid.eid)
+        ident = (sid.zid, sid.eid)  # ZenohId hashes and compares by value: no str per message
         self._last[ident] = time.monotonic()
 
     def count(self, now: float | None = None) -> int:
