@@ -185,6 +185,20 @@ class ServiceStatus(Message):
     detail = Field("S256", (), "free text, e.g. the stale inputs")
 
 
+class EpisodeStages(Message):
+    """How far an episode got: published by the sim just before its stop event. The task's
+    staged score is sampled through the episode (`stage_hz`); `best` is its maximum and
+    `first_s[i]` the sim time [s] since the start at which it first reached `levels[i]`
+    (-1: never). `names` lists the N stages, comma-separated, lowest first."""
+
+    episode = Field("<i8")
+    seed = Field("<i8")
+    best = Field("<f8", (), "highest staged score seen during the episode")
+    names = Field("S128")
+    levels = Field("<f8", ("N",))
+    first_s = Field("<f8", ("N",), "[s] since the start; -1 if not reached")
+
+
 class Topic(NamedTuple):
     """A key suffix under htd/<robot>/ and the message type that travels on it."""
 
@@ -197,6 +211,8 @@ EPISODE: Final = Topic("episode", EpisodeEvent)
 #: the running episode's start event again (its stamp: the start's sim time), about once a
 #: sim second and while lockstep is paused: for a service that (re)joins mid-episode
 EPISODE_CURRENT: Final = Topic("episode/current", EpisodeEvent)
+#: how far each episode got (its staged score through the episode), just before its stop
+EPISODE_STAGES: Final = Topic("episode/stages", EpisodeStages)
 SIM_RESET: Final = Topic("sim/reset", ResetRequest)
 SIM_TASK: Final = Topic("sim/task", TaskState)
 JOINTS: Final = Topic("state/joints", JointState)

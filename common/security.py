@@ -35,6 +35,7 @@ OWNERS: Final[dict[str, tuple[str, ...]]] = {
     "clock": ("sim",),
     "episode": ("sim",),
     "episode/current": ("sim",),
+    "episode/stages": ("sim",),
     "sim/task": ("sim",),
     "state/**": ("sim",),
     "sense/**": ("sim",),

@@ -93,20 +93,35 @@ def build_eval_profile(
     return p
 
 
+def mean_sem(xs: list[float]) -> tuple[float, float]:
+    n = len(xs)
+    mean = sum(xs) / n if n else 0.0
+    var = sum((x - mean) ** 2 for x in xs) / (n - 1) if n > 1 else 0.0
+    return mean, math.sqrt(var / n) if n > 1 else 0.0
+
+
 def summarize(task: str, checkpoint: str, results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Success rate, end-of-episode score (mean, sem) and, where every episode has its
+    stage report, the best score during the episode (mean, sem) and the fraction of
+    episodes that reached each stage."""
     n = len(results)
-    scores = [float(r["score"]) for r in results]
-    mean = sum(scores) / n if n else 0.0
-    var = sum((s - mean) ** 2 for s in scores) / (n - 1) if n > 1 else 0.0
-    return {
+    mean, sem = mean_sem([float(r["score"]) for r in results])
+    out: dict[str, Any] = {
         "task": task,
         "checkpoint": checkpoint,
         "episodes": n,
         "success_rate": sum(bool(r["success"]) for r in results) / n if n else 0.0,
         "score_mean": mean,
-        "score_sem": math.sqrt(var / n) if n > 1 else 0.0,
-        "per_episode": results,
+        "score_sem": sem,
     }
+    if n and all("best" in r for r in results):
+        out["best_mean"], out["best_sem"] = mean_sem([float(r["best"]) for r in results])
+        names = list(results[0]["stages"])
+        out["stage_rates"] = {
+            k: sum(r["stages"].get(k) is not None for r in results) / n for k in names
+        }
+    out["per_episode"] = results
+    return out
 
 
 def refused(status: Any) -> str:
@@ -123,9 +138,9 @@ def evaluate(
 ) -> tuple[list[dict[str, Any]], str]:
     """Run the profile (whose sim runs `seeds` in turn) until every seed has finished;
     returns (results, error)."""
-    tally = EpisodeTally(seeds)
-    results = tally.results
     with ZenohBus(prof.bus) as bus:
+        tally = EpisodeTally(seeds, stages=bus.subscriber(m.EPISODE_STAGES, mode="fifo"))
+        results = tally.results
         events = bus.subscriber(m.EPISODE, mode="fifo")
         status = bus.subscriber(m.POLICY_STATUS, mode="latest")
         end = run_episodes(prof, events, tally.see, lambda: len(results) >= len(seeds), stop,
@@ -137,11 +152,23 @@ class EpisodeTally:
     """The results of a run over `seeds` from the sim's episode events, in order (also
     used by the in-process runner, htd/eval_inproc.py)."""
 
-    def __init__(self, seeds: list[int], progress: bool = True) -> None:
+    def __init__(self, seeds: list[int], progress: bool = True, stages: Any = None) -> None:
         self.seeds = seeds
         self.progress = progress
         self.results: list[dict[str, Any]] = []
         self.started: dict[int, int] = {}  # episode -> sim_ns of its start event
+        self.stages_sub = stages  # a fifo subscriber of EPISODE_STAGES, or None
+        self.stages: dict[int, dict[str, Any]] = {}  # episode -> how far it got
+
+    def take_stages(self) -> None:
+        """Read the sim's stage reports so far; each goes into its episode's result (also
+        one that came in after its stop event)."""
+        while self.stages_sub is not None and (msg := self.stages_sub.try_recv()) is not None:
+            st = stages_of(msg)
+            self.stages[int(msg.episode)] = st
+            for r in self.results:
+                if r["episode"] == int(msg.episode) and r["seed"] == int(msg.seed):
+                    r.update(st)
 
     @property
     def done(self) -> bool:
@@ -149,6 +176,7 @@ class EpisodeTally:
 
     def see(self, ev: m.EpisodeEvent) -> str:
         """Take one event; why the run cannot go on ("" if it can)."""
+        self.take_stages()
         if why := interrupted(ev):
             return why
         if self.done or int(ev.seed) != self.seeds[len(self.results)]:
@@ -157,6 +185,7 @@ class EpisodeTally:
             self.started[int(ev.episode)] = ev.sim_ns
         elif text(ev.reason) not in NOT_COUNTED:
             self.results.append(_result(ev, self.started.get(int(ev.episode))))
+            self.results[-1].update(self.stages.get(int(ev.episode), {}))
             if self.progress:
                 _progress(self.results[-1], len(self.results), len(self.seeds))
         return ""
@@ -206,21 +235,36 @@ def _result(ev: m.EpisodeEvent, start_ns: int | None = None) -> dict[str, Any]:
     }
 
 
+def stages_of(msg: m.EpisodeStages) -> dict[str, Any]:
+    """A stage report as result fields: `best` (the highest staged score of the episode) and
+    `stages` ({name: sim seconds from the start when first reached, or None})."""
+    names = text(msg.names).split(",") if text(msg.names) else []
+    first = [float(x) for x in msg.first_s]
+    return {
+        "best": round(float(msg.best), 4),
+        "stages": {n: (round(t, 3) if t >= 0 else None) for n, t in zip(names, first, strict=True)},
+    }
+
+
 def _progress(r: dict[str, Any], done: int, total: int) -> None:
     print(
         f"[{done}/{total}] seed {r['seed']}: {'success' if r['success'] else 'fail'} "
-        f"score {r['score']:.2f} ({r['reason']})",
+        f"score {r['score']:.2f} ({r['reason']})"
+        + (f", best {r['best']:.2f}" if "best" in r else ""),
         file=sys.stderr,
         flush=True,
     )
 
 
 def table(summaries: list[dict[str, Any]]) -> str:
-    rows = [("checkpoint", "episodes", "success", "score (mean ± sem)")]
+    rows = [("checkpoint", "episodes", "success", "score (mean ± sem)", "best (mean ± sem)",
+             "stages reached")]  # fmt: skip
     for s in summaries:
+        best = f"{s['best_mean']:.3f} ± {s['best_sem']:.3f}" if "best_mean" in s else "-"
+        stages = " ".join(f"{k} {v:.2f}" for k, v in s.get("stage_rates", {}).items()) or "-"
         rows.append((s["checkpoint"], str(s["episodes"]), f"{s['success_rate']:.2f}",
-                     f"{s['score_mean']:.3f} ± {s['score_sem']:.3f}"))  # fmt: skip
-    widths = [max(len(r[i]) for r in rows) for i in range(4)]
+                     f"{s['score_mean']:.3f} ± {s['score_sem']:.3f}", best, stages))  # fmt: skip
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows)
 
 

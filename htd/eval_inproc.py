@@ -93,7 +93,11 @@ def run_stack(
     sim, services = build_stack(prof, bus)
     events = bus.subscriber(m.EPISODE, mode="fifo", depth=1 << 16)
     status = bus.subscriber(m.POLICY_STATUS, mode="latest")
-    tally = EpisodeTally(seeds, progress=progress)
+    tally = EpisodeTally(
+        seeds,
+        progress=progress,
+        stages=bus.subscriber(m.EPISODE_STAGES, mode="fifo", depth=1 << 12),
+    )
     error = ""
     t_end = None if timeout_s is None else time.monotonic() + timeout_s
 
@@ -102,6 +106,7 @@ def run_stack(
         while (ev := events.try_recv()) is not None:
             if why := tally.see(ev):
                 error = error or why
+        tally.take_stages()
 
     def take_raw() -> None:
         while raw is not None and tap is not None and (got := raw.try_recv()) is not None:

@@ -6,9 +6,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
+from common import messages as m
 from common.config import ConfigError
 from htd.eval import (
     EVAL_SEED0,
@@ -71,6 +73,44 @@ def test_summary_and_table() -> None:
     assert summarize("t", "c", [])["success_rate"] == 0.0
     text = table([s, {**s, "checkpoint": "other"}])
     assert text.splitlines()[0].startswith("checkpoint") and "0.500 ± 0.289" in text
+    assert "best_mean" not in s  # no stage reports: no best score
+
+
+def test_stage_reports_give_the_best_score_and_the_stages_reached() -> None:
+    """The sim's episode/stages reports go into the results (in either order with the stop
+    event) and the summary: the best score during the episode and each stage's rate."""
+    from common.membus import MemBus
+    from htd.eval import EpisodeTally
+
+    bus = MemBus()
+    tally = EpisodeTally([EVAL_SEED0, EVAL_SEED0 + 1], progress=False,
+                         stages=bus.subscriber(m.EPISODE_STAGES, mode="fifo"))  # fmt: skip
+    pub = bus.publisher(m.EPISODE_STAGES)
+
+    def report(ep: int, seed: int, best: float, first: list[float]) -> None:
+        pub.put(m.EpisodeStages(episode=ep, seed=seed, best=best, names=b"reached,lifted",
+                                levels=np.array([0.2, 0.6]), first_s=np.array(first)),
+                sim_ns=0)  # fmt: skip
+
+    def event(ep: int, seed: int, kind: int, score: float = 0.0) -> m.EpisodeEvent:
+        return m.EpisodeEvent.decode(m.EpisodeEvent(event=kind, task=b"insert_t", seed=seed,
+            episode=ep, success=0, score=score, reason=b"timeout" if kind else b"").encode(
+            sim_ns=1))  # fmt: skip
+
+    report(0, EVAL_SEED0, 0.6, [1.5, 4.0])
+    tally.see(event(0, EVAL_SEED0, 0))
+    tally.see(event(0, EVAL_SEED0, 1, 0.2))
+    tally.see(event(1, EVAL_SEED0 + 1, 0))
+    tally.see(event(1, EVAL_SEED0 + 1, 1, 0.0))
+    report(1, EVAL_SEED0 + 1, 0.2, [2.0, -1.0])  # after its stop
+    tally.take_stages()
+    r = tally.results
+    assert r[0]["best"] == 0.6 and r[0]["stages"] == {"reached": 1.5, "lifted": 4.0}
+    assert r[1]["best"] == 0.2 and r[1]["stages"] == {"reached": 2.0, "lifted": None}
+    s = summarize("insert_t", "ckpt", r)
+    assert s["best_mean"] == pytest.approx(0.4) and s["score_mean"] == pytest.approx(0.1)
+    assert s["stage_rates"] == {"reached": 1.0, "lifted": 0.5}
+    assert "reached 1.00 lifted 0.50" in table([s])
 
 
 @pytest.mark.slow

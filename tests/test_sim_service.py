@@ -261,3 +261,44 @@ def test_realtime_a_required_service_gone_faults_the_episode_and_holds() -> None
     got = [(int(e.event), int(e.episode), int(e.seed), text(e.reason))
            for e in iter(events.try_recv, None)]  # fmt: skip
     assert got == [(0, 0, 4, ""), (1, 0, 4, "fault"), (0, 1, 4, "")]
+
+
+def test_stage_tracker_keeps_the_best_score_and_when_each_level_was_first_reached() -> None:
+    from services.sim.service import StageTracker
+
+    st = StageTracker(((0.2, "reached"), (0.4, "grasped"), (1.0, "inserted")))
+    for score, t in ((0.0, 0.1), (0.2, 0.5), (0.4, 1.0), (0.2, 1.5), (0.4, 2.0), (0.0, 3.0)):
+        st.see(score, t)
+    msg = st.message(episode=4, seed=9)
+    assert msg.best == 0.4 and text(msg.names) == "reached,grasped,inserted"
+    assert list(msg.first_s) == [0.5, 1.0, -1.0]  # the first time, not a later one
+    st.clear()
+    assert st.best == 0.0 and list(st.first_s) == [-1.0, -1.0, -1.0]
+
+
+def test_each_episode_stop_comes_after_its_stage_report() -> None:
+    """The sim reports how far an episode got (episode/stages) just before its stop event,
+    once per episode; a reset request's stop gets one too."""
+    sim, bus = make_sim(seeds=(7, 3), episodes=2, episode_s=0.05, end_on=())
+    raw = bus.raw_subscriber(depth=1 << 16)
+    bus.publisher(m.SIM_RESET).put(m.ResetRequest(task="", seed=9), sim_ns=0)
+    for _ in range(100):
+        sim.sim_step()
+        if sim.done:
+            break
+    sim.teardown()
+    from common.wire import decode_any
+
+    seq = []
+    for suffix, data in iter(raw.try_recv, None):
+        if suffix in (m.EPISODE.suffix, m.EPISODE_STAGES.suffix):
+            seq.append((suffix, decode_any(data)))
+    kinds = [(s, int(x.event)) if s == "episode" else (s, int(x.seed)) for s, x in seq]
+    assert kinds == [("episode/stages", 7), ("episode", 1), ("episode", 0),
+                     ("episode/stages", 9), ("episode", 1), ("episode", 0),
+                     ("episode/stages", 3), ("episode", 1)]  # fmt: skip
+    rep = seq[-2][1]
+    assert text(rep.names).split(",")[0] == "reached" and len(rep.levels) == 5
+    assert 1.0 >= rep.best >= seq[-1][1].score  # the best is at least the end score
+    with pytest.raises(ConfigError, match="stage_hz"):
+        SimConfig(stage_hz=0)

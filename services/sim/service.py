@@ -67,6 +67,7 @@ class SimConfig(ServiceConfig):
     end_on: tuple[Literal["success", "fall"], ...] = ("success", "fall")
     episodes: int = 0  # after this many episodes end (not by request), hold; 0: no limit
     seeds: tuple[int, ...] = ()  # the episodes' seeds in turn, in place of seed, seed + 1, ...
+    stage_hz: float = 20.0  # how often the task's staged score is sampled (episode/stages)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -83,6 +84,8 @@ class SimConfig(ServiceConfig):
             raise ConfigError(f"camera_hz: {self.camera_hz} must be in (0, {self.physics_hz}]")
         if self.episodes < 0:
             raise ConfigError(f"episodes: {self.episodes} must be >= 0 (0: no limit)")
+        if not 0 < self.stage_hz <= self.physics_hz:
+            raise ConfigError(f"stage_hz: {self.stage_hz} must be in (0, {self.physics_hz}]")
 
 
 class SimService(Service[SimConfig]):
@@ -101,6 +104,9 @@ class SimService(Service[SimConfig]):
         )
         self.state_sched = Schedule(cfg.rate_hz, cfg.physics_hz)
         self.camera_sched = Schedule(cfg.camera_hz, cfg.physics_hz)
+        self.stage_sched = Schedule(cfg.stage_hz, cfg.physics_hz)
+        task = self.physics.task
+        self._stages = StageTracker(task.stages if task is not None else ())
         self.targets: dict[str, Input[Any]] = {
             k: self.input(t, deadline_s=cfg.target_deadline_s) for k, t in TARGETS
         }
@@ -228,7 +234,14 @@ class SimService(Service[SimConfig]):
         self._apply_targets()
         healthy = self.physics.step()
         self.step_index += 1
+        if self._start is not None and healthy and self.stage_sched.is_tick(self.step_index):
+            self._stages.see(self.physics.score(), self._episode_s())
         self._episode_rules(healthy)
+
+    def _episode_s(self) -> float:
+        """Sim time [s] since the running episode's start (0 without one)."""
+        start = self._start[1] if self._start is not None else self.step_index * PHYSICS_STEP_NS
+        return (self.step_index * PHYSICS_STEP_NS - start) / 1e9
 
     def _watch_required(self, period_s: float = 0.1) -> None:
         """Realtime, where time cannot stop: a required service that was up and whose
@@ -351,6 +364,11 @@ class SimService(Service[SimConfig]):
         self._publish_event(0, "")
 
     def _end_episode(self, reason: str) -> None:
+        if self._start is not None:  # how far it got, just before its stop
+            if reason != "nan":
+                self._stages.see(self.physics.score(), self._episode_s())
+            self.publish(m.EPISODE_STAGES, self._stages.message(self.episode, self.seed),
+                         self.step_index * PHYSICS_STEP_NS)  # fmt: skip
         self._publish_event(1, reason)
         log.info(
             "episode %d (seed %d) ended: %s, success=%s score=%.2f",
@@ -373,6 +391,8 @@ class SimService(Service[SimConfig]):
         )
         self.publish(m.EPISODE, ev, self.step_index * PHYSICS_STEP_NS)
         self._start = (ev, self.step_index * PHYSICS_STEP_NS) if event == 0 else None
+        if event == 0:
+            self._stages.clear()
 
     # -- publishing -------------------------------------------------------------------------
 
@@ -420,3 +440,25 @@ class _Messages:
         self.tactile = (m.Tactile(), m.Tactile())
         self.force = (m.HandForce(), m.HandForce())
         self.clock = m.Clock()
+
+
+class StageTracker:
+    """The best staged score of an episode and when it first reached each stage level."""
+
+    def __init__(self, stages: tuple[tuple[float, str], ...]) -> None:
+        self.levels = np.array([lv for lv, _ in stages], dtype=np.float64)
+        self.names = ",".join(n for _, n in stages).encode()
+        self.clear()
+
+    def clear(self) -> None:
+        self.best = 0.0
+        self.first_s = np.full(len(self.levels), -1.0)
+
+    def see(self, score: float, t_s: float) -> None:
+        self.best = max(self.best, score)
+        new = (self.first_s < 0) & (self.levels <= score + 1e-9)
+        self.first_s[new] = t_s
+
+    def message(self, episode: int, seed: int) -> m.EpisodeStages:
+        return m.EpisodeStages(episode=episode, seed=seed, best=self.best, names=self.names,
+                               levels=self.levels, first_s=self.first_s.copy())  # fmt: skip

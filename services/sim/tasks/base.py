@@ -17,6 +17,9 @@ class Task(ABC):
     """
 
     name: str = ""
+    #: the staged score's levels and their names, lowest first (the last is success):
+    #: the sim reports when an episode first reached each (`episode/stages`)
+    stages: tuple[tuple[float, str], ...] = ()
 
     @abstractmethod
     def add_to_spec(self, spec: mujoco.MjSpec) -> None:

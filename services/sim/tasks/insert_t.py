@@ -80,6 +80,8 @@ class InsertT(Task):
     """The insert_t task; see the module docstring for frames."""
 
     name = "insert_t"
+    stages = ((0.2, "reached"), (0.4, "grasped"), (0.6, "lifted"), (0.8, "aligned"),
+              (1.0, "inserted"))  # fmt: skip
 
     def __init__(self, cfg: InsertTConfig | None = None) -> None:
         self.cfg = cfg or InsertTConfig()
