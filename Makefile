@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test test-all lint demo demo-bus bench clean
+.PHONY: setup test test-all lint demo demo-bus bench chaos clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -51,6 +51,10 @@ demo-bus: $(STAMP)
 	$(VENV)/bin/htd hz demo/chatter status/talker status/listener --duration 6; \
 	$(VENV)/bin/htd ps; \
 	wait
+
+# The fault scenarios of docs/reliability.md against real processes (~3 min): a table.
+chaos: $(STAMP)
+	$(VENV)/bin/htd chaos
 
 bench: $(STAMP)
 	$(VENV)/bin/htd bench bus --json

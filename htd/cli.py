@@ -43,6 +43,7 @@ MODULES: dict[str, tuple[str, str, bool]] = {
     "view": ("services.viewer.cli", "rerun viewer: live from the bus or from an MCAP file", True),
     "train": ("training.cli", "train a policy preset, or: synth, export-lerobot, lbc", False),
     "results": ("htd.results", "collect, train every preset, evaluate, write the table", True),
+    "chaos": ("htd.chaos", "fault scenarios against real processes, with a table", False),
     "certs": ("htd.certs", "the secure bus's CA and per-service certificates (mTLS)", False),
     "harness": ("services.teleop.harness", "scripted operator, whole chain in 1 process", False),
     "synthetic": (

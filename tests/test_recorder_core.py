@@ -154,6 +154,28 @@ def test_messages_between_episodes_are_held_for_the_next_file(tmp_path: Path) ->
     assert meta["recorder_stats"][0]["held_dropped"] == "1"
 
 
+def test_the_stop_of_an_episode_never_seen_starting_is_not_put_into_the_next_file(
+    tmp_path: Path,
+) -> None:
+    """`htd chaos` recorder-hang: a recorder that started (or was stopped) mid-episode gets
+    that episode's stop with no file open. It and what was held before it belong to the
+    lost episode: they are dropped and counted, not written into the next episode's file."""
+    rec, feed = recorder(tmp_path, hold_s=10.0)
+    feed.put(m.CMD_BODY, m.BodyCommand(height=0.1))  # the lost episode's tail
+    feed.stop(episode=2)
+    feed.put(m.CMD_BODY, m.BodyCommand(height=0.2))  # between episodes: held for the next
+    feed.start(episode=3)
+    feed.stop(episode=3)
+    rec.close()
+    assert len(rec.files) == 1
+    msgs, meta = contents(rec.files[0])
+    eps = [(int(x.event), int(x.episode)) for t, x in msgs if t.endswith("/episode")]  # type: ignore[attr-defined]
+    assert eps == [(0, 3), (1, 3)]
+    assert [float(x.height) for t, x in msgs if t.endswith("cmd/body")] == [0.2]  # type: ignore[attr-defined]
+    assert meta["episode"][0]["complete"] == "true"
+    assert rec.session.held_dropped == 2
+
+
 def test_sequence_gaps_are_counted_and_stored(tmp_path: Path) -> None:
     rec, feed = recorder(tmp_path)
     feed.start()

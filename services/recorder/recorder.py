@@ -216,6 +216,18 @@ class Recorder:
             self._start_lost = self._episode_gaps()
             self._route(EPISODE.suffix, ev, data, recv_ns)
             return
+        if self.file is None and self.cfg.split == "episode":
+            # the stop of an episode whose start this recorder never saw (it started, or
+            # was stopped, mid-episode): it and the messages held before it belong to that
+            # lost episode, not to the next file (counted as held_dropped)
+            n = len(self._held) + 1
+            self._held.clear()
+            self.session.held_dropped += n
+            self.window.held_dropped += n
+            log.warning("episode %d stopped without a file (its start was not seen): its "
+                        "stop and %d held message(s) dropped", int(ev.episode), n - 1)  # fmt: skip
+            self._start = None
+            return
         self._route(EPISODE.suffix, ev, data, recv_ns)  # stop
         broken = self._not_one_episode(ev)
         if self.file is not None and self.cfg.split == "episode":
