@@ -15,7 +15,8 @@ evaluation per seed):
 3. select (with `--select K`): every K-th of the run's checkpoints (training keeps one
    each `--steps`/K steps) is evaluated closed loop on `--select-episodes` validation
    seeds (from VAL_SEED0, disjoint from the test seeds), OUT/select/P/step_N.json each;
-   the best by validation success (ties: the higher mean score, then the later step)
+   the best by validation success (ties: the higher mean best score during the episode,
+   from the sim's stage reports, then the higher mean end score, then the later step)
    becomes OUT/runs/P/selected, the same rule for every preset;
 4. eval: `htd eval` of each OUT/runs/P/selected (else latest) on the same held-out seeds (evaluation
    seeds are disjoint from collection seeds), one OUT/eval/P.json each. Seeds already in
@@ -185,8 +186,14 @@ def select_steps(steps: int, k: int) -> list[int]:
 
 
 def best_checkpoint(table: dict[int, dict[str, Any]]) -> int:
-    """The step with the best validation success (ties: higher mean score, then later)."""
-    return max(table, key=lambda st: (table[st]["success_rate"], table[st]["score_mean"], st))
+    """The step with the best validation success (ties: the higher mean best score during
+    the episode where the evaluation has it, then the higher mean end score, then later)."""
+
+    def key(st: int) -> tuple[float, float, float, int]:
+        t = table[st]
+        return (t["success_rate"], t.get("best_mean", t["score_mean"]), t["score_mean"], st)
+
+    return max(table, key=key)
 
 
 def select(args: argparse.Namespace, out: Path, state: State, preset: str) -> None:
@@ -221,7 +228,8 @@ def select(args: argparse.Namespace, out: Path, state: State, preset: str) -> No
     tmp.symlink_to(f"step_{best:07d}")
     tmp.replace(link)
     summary = {"preset": preset, "chosen": best, "seeds": seeds, "checkpoints": {
-        str(st): {k: t[k] for k in ("success_rate", "score_mean", "score_sem")}
+        str(st): {k: t[k] for k in ("success_rate", "score_mean", "score_sem", "best_mean",
+                                    "stage_rates") if k in t}
         for st, t in sorted(table.items())}}  # fmt: skip
     (out / "select" / f"{preset}.json").write_text(json.dumps(summary, indent=1))
 
@@ -444,13 +452,13 @@ def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]
         path = out / "eval" / f"{p}.json"
         paper = PAPER_INSERT_T.get(p, "–")
         if not path.exists():
-            rows.append(f"| {LABELS.get(p, p)} (`{p}`) | – | – | {paper} | – | – |")
+            rows.append(f"| {LABELS.get(p, p)} (`{p}`) | – | – | – | {paper} | – | – |")
             continue
         raw = json.loads(path.read_text())
         # the table's seeds only (the file may hold more, from a larger --eval-episodes)
         by_seed = {e.get("seed"): e for e in raw.get("per_episode", []) if e.get("seed") in want}
         if not by_seed:
-            rows.append(f"| {LABELS.get(p, p)} (`{p}`) | – | – | {paper} | – | – |")
+            rows.append(f"| {LABELS.get(p, p)} (`{p}`) | – | – | – | {paper} | – | – |")
             continue
         s = summarize(raw["task"], raw["checkpoint"], list(by_seed.values()))
         evaluated[p] = list(by_seed.values())
@@ -460,7 +468,7 @@ def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]
             f"| {LABELS.get(p, p)} (`{p}`) | {s['success_rate']:.2f}"
             + (f" ({len(by_seed)} of {len(seeds)} seeds)" if len(by_seed) < len(seeds) else "")
             + " "
-            f"| {s['score_mean']:.3f} ± {s['score_sem']:.3f} | {paper} "
+            f"| {s['score_mean']:.3f} ± {s['score_sem']:.3f} | {_best(s)} | {paper} "
             f"| {step}{'' if step == now else f' (run now at {now})'} "
             f"| {_ends(s['per_episode'])} |"
         )
@@ -473,7 +481,7 @@ def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]
             ends = _ends(so["per_episode"])
             rows.append(f"| the scripted operator, the demonstrator (reference) "
                         f"| {so['success_rate']:.2f} | {so['score_mean']:.3f} ± "
-                        f"{so['score_sem']:.3f} | – | – | {ends} |")  # fmt: skip
+                        f"{so['score_sem']:.3f} | {_best(so)} | – | – | {ends} |")  # fmt: skip
     lines = [
         "# Results: the paper's comparison in simulation (insert_t)",
         "",
@@ -499,9 +507,9 @@ def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]
         + ", ".join(f"{p} {state.wall_s(f'eval/{p}') / 60:.1f} min" for p in presets)
         + ".",
         "",
-        "| model | success rate | task score (mean ± SEM) | paper, real robot | steps "
-        "| episodes ended by |",
-        "|---|---|---|---|---|---|",
+        "| model | success rate | task score (mean ± SEM) | best score during the episode "
+        "| paper, real robot | steps | episodes ended by |",
+        "|---|---|---|---|---|---|---|",
         *rows,
         "",
         *significance_lines(evaluated),
@@ -511,6 +519,15 @@ def report(args: argparse.Namespace, out: Path, state: State, presets: list[str]
         "",
     ]
     return "\n".join(lines)
+
+
+def _best(s: dict[str, Any]) -> str:
+    """The best staged score during the episode (mean ± SEM) and the stages reached, or –
+    for an evaluation made before the sim reported stages."""
+    if "best_mean" not in s:
+        return "–"
+    rates = ", ".join(f"{k} {v:.2f}" for k, v in s.get("stage_rates", {}).items())
+    return f"{s['best_mean']:.3f} ± {s['best_sem']:.3f} ({rates})"
 
 
 #: (A, B) pairs the paper argues about; "better_act": the ACT model with more successes

@@ -112,7 +112,7 @@ def test_stages_resume_where_their_outputs_stop(tmp_path: Path, monkeypatch: Any
     assert "episodes=success" in train
     assert [e[e.index("--checkpoint") + 1].split("/")[-2] for e in evals] == ["act", "htd"]
     text = doc.read_text()
-    assert "| ACT (vision + proprio) (`act`) | 0.50 | 0.600 ± 0.400 | 0.35 | 40 |" in text
+    assert "| ACT (vision + proprio) (`act`) | 0.50 | 0.600 ± 0.400 | – | 0.35 | 40 |" in text
     assert "| 40 | fallen 1 (median 2.0 s), success 1 (median 9.0 s) |" in text
     assert "4 successful" in text and "htd eval --task insert_t" in text
     # everything present: a second run starts nothing but the eval of the model whose
@@ -474,6 +474,10 @@ def test_select_training_keeps_a_checkpoint_at_every_compared_step(
     assert results.select_steps(100, 3) == [33, 66, 99, 100]
     tie = {"success_rate": 0.5, "score_mean": 0.5}
     assert results.best_checkpoint({10: tie, 20: tie}) == 20
+    # no success anywhere: how far the episodes got breaks the tie before the end state
+    far = {"success_rate": 0.0, "score_mean": 0.1, "best_mean": 0.6}
+    near = {"success_rate": 0.0, "score_mean": 0.3, "best_mean": 0.2}
+    assert results.best_checkpoint({10: far, 20: near}) == 10
 
 
 def test_the_report_draws_the_curves_from_the_run_files(tmp_path: Path) -> None:
