@@ -5,7 +5,8 @@ of this process); this thread watches the sim's episode events and the policy's 
 Seeds:
 
 - Evaluation seeds start at `EVAL_SEED0` = 1_000_000; collection uses small seeds (0, 1, ...
-  by default), so the two never overlap. Seeds below EVAL_SEED0 are refused.
+  by default), so the two never overlap. Seeds below EVAL_SEED0 are refused, except with
+  `--operator` (the scripted operator: its success on collection seeds checks the sim).
 - The sim is given the seeds (`sim.seeds`) and their number (`sim.episodes`): it starts
   each one as the previous episode ends and holds after the last. No request, no race, the
   whole run is deterministic, and with `--record` the files are exactly the evaluated
@@ -38,11 +39,13 @@ from services.registry import service_class
 EVAL_SEED0 = 1_000_000
 
 
-def eval_seeds(episodes: int, seeds: list[int] | None = None) -> list[int]:
-    """The seeds to run: `seeds` if given, else EVAL_SEED0, EVAL_SEED0 + 1, ..."""
+def eval_seeds(episodes: int, seeds: list[int] | None = None, any_seed: bool = False) -> list[int]:
+    """The seeds to run: `seeds` if given, else EVAL_SEED0, EVAL_SEED0 + 1, ...; seeds below
+    EVAL_SEED0 (collection seeds) are refused unless `any_seed` (the scripted operator,
+    which learned nothing from them: its success on the collection seeds is a check)."""
     if seeds:
         low = [s for s in seeds if s < EVAL_SEED0]
-        if low:
+        if low and not any_seed:
             raise ConfigError(f"--seeds: {low} below {EVAL_SEED0} may be collection seeds")
         if len(set(seeds)) != len(seeds):
             raise ConfigError(f"--seeds: {seeds} has duplicates")
@@ -299,7 +302,7 @@ def eval_main(
         raise ConfigError("--jobs: needs --in-process (the processes run one stack)")
     if in_process and record:
         raise ConfigError("--record: needs the processes (the recorder); drop --in-process")
-    run_seeds = eval_seeds(episodes, seeds)
+    run_seeds = eval_seeds(episodes, seeds, any_seed=operator)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -36,6 +36,7 @@ def test_eval_seeds_are_disjoint_from_collection_seeds() -> None:
     assert eval_seeds(1, [1_000_007, 1_000_003]) == [1_000_007, 1_000_003]
     with pytest.raises(ConfigError, match="collection seeds"):
         eval_seeds(1, [0, 1])
+    assert eval_seeds(1, [0, 1], any_seed=True) == [0, 1]  # --operator: the demonstrator
     with pytest.raises(ConfigError, match="duplicates"):
         eval_seeds(1, [EVAL_SEED0, EVAL_SEED0])
     with pytest.raises(ConfigError, match="episodes"):
