@@ -159,6 +159,15 @@ def split(seeds: list[int], jobs: int) -> list[list[int]]:
     return out
 
 
+def _die_with_parent(parent: int) -> None:
+    """Pool initializer: SIGTERM this worker when the process that made the pool dies."""
+    from common.supervisor import _pdeathsig
+
+    _pdeathsig()
+    if os.getppid() != parent:  # it died before the line above
+        os._exit(1)
+
+
 def _worker(args: tuple[Profile, list[int], float | None]) -> tuple[list[dict[str, Any]], str]:
     prof, seeds, timeout_s = args
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -179,7 +188,8 @@ def evaluate_inproc(
     if len(runs) == 1:
         return run_stack(prof_of(seeds), seeds, timeout_s, stop)
     ctx = mp.get_context("spawn")
-    with ctx.Pool(len(runs)) as pool:
+    # workers end with this process, even when it is killed (no orphans holding the CPU)
+    with ctx.Pool(len(runs), initializer=_die_with_parent, initargs=(os.getpid(),)) as pool:
         pending = pool.map_async(_worker, [(prof_of(r), r, timeout_s) for r in runs])
         while not pending.ready():
             if stop.is_set():

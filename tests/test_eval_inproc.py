@@ -203,3 +203,47 @@ def test_jobs_give_the_runs_of_their_seeds() -> None:
                            stop=threading.Event(), progress=False)  # fmt: skip
     assert not err
     assert {**both["per_episode"][2], "episode": 0} == alone[0]
+
+
+def test_in_process_workers_die_with_the_process_that_made_them(tmp_path: Path) -> None:
+    """`--jobs N` workers are SIGTERMed when their parent dies, even by SIGKILL, in the
+    middle of their work: no orphan evaluation keeps both cores busy."""
+    import signal
+    import sys
+    import time
+
+    script = tmp_path / "pool.py"
+    script.write_text(
+        "import multiprocessing as mp, os, sys, time\n"
+        "from htd.eval_inproc import _die_with_parent\n"
+        "def pid(_):\n"
+        "    return os.getpid()\n"
+        "if __name__ == '__main__':\n"
+        "    pool = mp.get_context('spawn').Pool(2, initializer=_die_with_parent,\n"
+        "                                        initargs=(os.getpid(),))\n"
+        "    pids = sorted(set(pool.map(pid, range(8), chunksize=1)))\n"
+        "    pool.map_async(time.sleep, [60, 60], chunksize=1)  # busy, as in an evaluation\n"
+        "    time.sleep(0.5)\n"
+        "    print(*pids, flush=True)\n"
+        "    time.sleep(60)\n"
+    )
+    proc = subprocess.Popen([sys.executable, str(script)], cwd=ROOT, stdout=subprocess.PIPE,
+                            text=True)  # fmt: skip
+    assert proc.stdout is not None
+    workers = [int(p) for p in proc.stdout.readline().split()]
+    assert workers and all(_alive(p) for p in workers)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    t_end = time.monotonic() + 10
+    while any(_alive(p) for p in workers) and time.monotonic() < t_end:
+        time.sleep(0.05)
+    assert not any(_alive(p) for p in workers)
+
+
+def _alive(pid: int) -> bool:
+    """Whether `pid` runs (a zombie, dead but not reaped by init yet, does not)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ")[1][0] != "Z"
+    except FileNotFoundError:
+        return False
