@@ -105,8 +105,7 @@ class SimService(Service[SimConfig]):
         self.state_sched = Schedule(cfg.rate_hz, cfg.physics_hz)
         self.camera_sched = Schedule(cfg.camera_hz, cfg.physics_hz)
         self.stage_sched = Schedule(cfg.stage_hz, cfg.physics_hz)
-        task = self.physics.task
-        self._stages = StageTracker(task.stages if task is not None else ())
+        self._stages = StageTracker(())
         self.targets: dict[str, Input[Any]] = {
             k: self.input(t, deadline_s=cfg.target_deadline_s) for k, t in TARGETS
         }
@@ -391,8 +390,9 @@ class SimService(Service[SimConfig]):
         )
         self.publish(m.EPISODE, ev, self.step_index * PHYSICS_STEP_NS)
         self._start = (ev, self.step_index * PHYSICS_STEP_NS) if event == 0 else None
-        if event == 0:
-            self._stages.clear()
+        if event == 0:  # the task may have changed (a reset request names one)
+            task = self.physics.task
+            self._stages = StageTracker(task.stages if task is not None else ())
 
     # -- publishing -------------------------------------------------------------------------
 
