@@ -8,6 +8,9 @@ by a killed or hung controller in lockstep or by a garbage flood, 0 merged or mi
 episode files, 0 messages from an unauthorised publisher delivered under the secure bus).
 
 Scenarios (`--scenarios a,b`; default all):
+- `baseline`: no fault, the lbc scenarios' setup (`lbc-lockstep` with the exerciser's
+  torso at the neutral stand, arms moving) for as long as a fault scenario: its falls
+  must be 0, so that any fall below is the fault's.
 - `kill-lbc`: SIGKILL of the lbc under `lbc-lockstep` (the robot balancing on its own):
   the sim must pause until the supervisor's restart answers, then go on; falls counted.
 - `hang-lbc`: SIGSTOP of the lbc for `--hang-s`, then SIGCONT: the sim must pause (sim
@@ -113,8 +116,12 @@ class Watch:
             if t >= since and int(ev.event) == 1 and text(ev.reason) == "fallen"
         )  # fmt: skip
 
-    def starts(self, since: float = 0.0) -> int:
-        return sum(1 for t, ev in self.events if t >= since and int(ev.event) == 0)
+    def starts(self, since: float = 0.0, seed: int | None = None) -> int:
+        """Episode starts seen since `since` (of that seed, if given)."""
+        return sum(
+            1 for t, ev in self.events
+            if t >= since and int(ev.event) == 0 and (seed is None or int(ev.seed) == seed)
+        )  # fmt: skip
 
     def advanced_s(self, t0: float, t1: float) -> float:
         """Sim seconds the stamps advanced between wall times t0 and t1."""
@@ -202,7 +209,22 @@ def _rdv() -> str:
     return f"tcp/127.0.0.1:{free_port()}"
 
 
-LBC = {"sim": {"episode_s": 600.0}}
+#: the lbc balancing a standing robot whose arms move (no torso commands: the sampled ones
+#: topple the model-based lbc now and then, and a fall must be the fault's)
+LBC: dict[str, dict[str, Any]] = {"sim": {"episode_s": 600.0}, "exercise": {"torso": "neutral"}}
+
+
+def baseline(a: argparse.Namespace) -> Outcome:
+    """No fault: the falls of the lbc scenarios' setup alone over a scenario's length."""
+    window = 2 * a.settle_s + a.hang_s
+    with Stack(profile("lbc-lockstep", _rdv(), LBC), a.start_timeout) as st:
+        t0 = time.monotonic()
+        time.sleep(window)
+        falls = st.watch.falls(t0)
+        advanced = st.watch.advanced_s(t0, time.monotonic())
+    figs = {"window_s": window, "sim_s_advanced": round(advanced, 2), "falls": falls}
+    what = "no fault: the robot stands, arms moving" if falls == 0 else "falls without a fault"
+    return Outcome("baseline", what, figs, falls == 0 and advanced > 0)
 
 
 def kill_lbc(a: argparse.Namespace) -> Outcome:
@@ -343,12 +365,16 @@ try:
     with ZenohBus(BusConfig(rendezvous=rdv.replace("tls/", "tcp/"))) as bus:
         r = bus.publisher(m.SIM_RESET)
         for _ in range(20):
-            r.put(m.ResetRequest(task=b"", seed=424242), sim_ns=0)
+            r.put(m.ResetRequest(task=b"", seed=424242), sim_ns=0)  # STRANGER_SEED
             time.sleep(0.05)
         print("alive", len(bus.alive(timeout=1.0)))
 except Exception as e:
     print("refused", type(e).__name__)
 """
+
+
+STRANGER_SEED = 424242  # the seed of the unauthorised reset requests
+OPERATOR_SEED = 7  # the control's
 
 
 def stranger(a: argparse.Namespace) -> Outcome:
@@ -358,15 +384,18 @@ def stranger(a: argparse.Namespace) -> Outcome:
 
     pki = Path(tempfile.mkdtemp(prefix="htd-chaos-pki-"))
     init_pki(pki)
-    rdv = _rdv()
-    prof = profile("lbc-lockstep", rdv, LBC, {"security": "mtls", "pki": str(pki)})
+    prof = profile("lbc-lockstep", _rdv(), LBC, {"security": "mtls", "pki": str(pki)})
     with Stack(prof, a.start_timeout) as st:
+        # what reaches a certified process (every process applies the same ACL on ingress)
+        resets = st.bus.subscriber(m.SIM_RESET, mode="fifo", depth=4096)
+        bodies = st.bus.subscriber(m.CMD_BODY, mode="fifo", depth=1 << 16)
         time.sleep(a.settle_s)
         t0 = time.monotonic()
         with ZenohBus(replace(prof.bus, identity="recorder")) as bus:
             reset, body = bus.publisher(m.SIM_RESET), bus.publisher(m.CMD_BODY)
+            time.sleep(0.5)
             for _ in range(20):
-                reset.put(m.ResetRequest(task=b"", seed=424242), sim_ns=0)
+                reset.put(m.ResetRequest(task=b"", seed=STRANGER_SEED), sim_ns=0)
                 body.put(m.BodyCommand(vel=[0.0, 0.0, 0.0], rpy=[0.6, 0.6, 0.0], height=0.4),
                          sim_ns=0)  # fmt: skip
                 time.sleep(0.05)
@@ -374,22 +403,26 @@ def stranger(a: argparse.Namespace) -> Outcome:
                                 str(pki)], capture_output=True, text=True, timeout=60,
                                cwd=Path(__file__).resolve().parent.parent)  # fmt: skip
         time.sleep(2.0)
-        stranger_starts = st.watch.starts(t0)
+        got_resets = sum(int(r.seed) == STRANGER_SEED for r in iter(resets.try_recv, None))
+        got_bodies = sum(abs(float(b.height) - 0.4) < 1e-9 and abs(float(b.rpy[0]) - 0.6) < 1e-9
+                         for b in iter(bodies.try_recv, None))  # fmt: skip
+        obeyed = st.watch.starts(t0, seed=STRANGER_SEED)
         falls = st.watch.falls(t0)
         t1 = time.monotonic()
         with ZenohBus(replace(prof.bus, identity="operator")) as bus:
             reset = bus.publisher(m.SIM_RESET)
             time.sleep(0.5)
-            reset.put(m.ResetRequest(task=b"", seed=7), sim_ns=0)
+            reset.put(m.ResetRequest(task=b"", seed=OPERATOR_SEED), sim_ns=0)
             deadline = time.monotonic() + 10
-            while st.watch.starts(t1) == 0 and time.monotonic() < deadline:
+            while st.watch.starts(t1, seed=OPERATOR_SEED) == 0 and time.monotonic() < deadline:
                 time.sleep(0.05)
-        operator_starts = st.watch.starts(t1)
+        control = st.watch.starts(t1, seed=OPERATOR_SEED)
     line = (plain.stdout.strip().splitlines() or ["?"])[-1]
     plain_in = line.startswith("alive") and line != "alive 0"
-    figs = {"stranger_resets_obeyed": stranger_starts, "falls": falls,
-            "plain_session": line, "operator_resets_obeyed": operator_starts}  # fmt: skip
-    ok = stranger_starts == 0 and falls == 0 and not plain_in and operator_starts >= 1
+    figs = {"stranger_resets_delivered": got_resets, "stranger_cmds_delivered": got_bodies,
+            "stranger_resets_obeyed": obeyed, "plain_session": line,
+            "operator_resets_obeyed": control, "falls": falls}  # fmt: skip
+    ok = got_resets == 0 and got_bodies == 0 and obeyed == 0 and not plain_in and control >= 1
     what = ("the recorder's certificate and a plain session were not obeyed; the operator was"
             if ok else "an unauthorised message got through, or the control failed")  # fmt: skip
     return Outcome("stranger", what, figs, ok)
@@ -400,6 +433,7 @@ def _r(x: float | None) -> float | None:
 
 
 SCENARIOS: dict[str, Callable[[argparse.Namespace], Outcome]] = {
+    "baseline": baseline,
     "kill-lbc": kill_lbc,
     "hang-lbc": hang_lbc,
     "flood": flood,

@@ -20,7 +20,7 @@ def args(**kw: object) -> argparse.Namespace:
 
 
 def test_unknown_scenarios_and_bad_durations_name_the_option() -> None:
-    with pytest.raises(ConfigError, match="--scenarios: \\['nope'\\] unknown; valid: kill-lbc"):
+    with pytest.raises(ConfigError, match=r"--scenarios: \['nope'\] unknown; valid: baseline,"):
         main(args(scenarios="flood,nope"))
     with pytest.raises(ConfigError, match="--hang-s: 0.0 must be > 0"):
         main(args(hang_s=0.0))

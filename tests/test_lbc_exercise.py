@@ -45,3 +45,27 @@ def test_a_new_command_when_an_episode_starts_after_a_fall() -> None:
     assert svc.commands == 3 and not np.array_equal(third, second[0]), "the regular redraw"
     svc.episode_started(started_at(80 * PERIOD_NS))  # the command was drawn at its start
     assert np.array_equal(tick(81), third) and svc.commands == 3
+
+
+def test_torso_neutral_keeps_the_standing_command_and_moves_the_arms() -> None:
+    from common.commands import NEUTRAL
+    from common.config import ConfigError
+
+    bus = MemBus()
+    cfg = ExerciseConfig(clock="lockstep", resample_s=0.1, torso="neutral",
+                         bus=BusConfig(rendezvous=""))  # fmt: skip
+    svc = ExerciseService(cfg, bus)
+    svc.setup()
+    body = bus.subscriber(m.CMD_BODY, mode="fifo", depth=1000)
+    upper = bus.subscriber(m.TARGET_UPPER, mode="fifo", depth=1000)
+    for k in range(40):  # eight redraws
+        svc.run_tick(Tick(k, k * PERIOD_NS, time.time_ns(), k * 4), None)
+    cmds = list(iter(body.try_recv, None))
+    arms = [np.asarray(u.q).copy() for u in iter(upper.try_recv, None)]
+    assert len(cmds) == 40 and all(float(c.height) == NEUTRAL.height for c in cmds)
+    assert all(not np.asarray(c.rpy).any() and not np.asarray(c.vel).any() for c in cmds)
+    assert not np.allclose(arms[0], arms[-1])  # the arms still move
+    import pytest
+
+    with pytest.raises(ConfigError, match="torso: 'tilt'; valid: 'sample', 'neutral'"):
+        ExerciseConfig(torso="tilt")  # type: ignore[arg-type]

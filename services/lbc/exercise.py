@@ -8,7 +8,8 @@ publishes
   `resample_s` and at the start of each episode (after a fall the sim resets the robot and
   starts one: the command that made it fall does not run on); with `velocity = "zero"`
   (default: the `model` backend does not walk) the base velocity stays 0, with "sample" it
-  is drawn like the other fields;
+  is drawn like the other fields; with `torso = "neutral"` the command stays the neutral
+  stand (only the arms move: `htd chaos`'s fall-free baseline);
 - `target/upper`: minimum-jerk moves between random arm postures within `arm_fraction` of
   each joint's range around the default pose (the role IK has in teleoperation).
 
@@ -24,7 +25,7 @@ from typing import Literal
 import numpy as np
 
 from common import robot
-from common.commands import HIGH, LOW, sample_command
+from common.commands import HIGH, LOW, NEUTRAL, sample_command
 from common.config import ConfigError
 from common.messages import CMD_BODY, TARGET_UPPER, BodyCommand, EpisodeEvent, UpperTarget
 from common.service import Service, ServiceConfig, Tick
@@ -37,12 +38,15 @@ class ExerciseConfig(ServiceConfig):
     seed: int = 0
     resample_s: float = 4.0
     velocity: Literal["zero", "sample"] = "zero"
+    torso: Literal["sample", "neutral"] = "sample"  # "neutral": stand (DESIGN §4b), arms move
     arm_fraction: float = 0.25
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.velocity not in ("zero", "sample"):
             raise ConfigError(f"velocity: {self.velocity!r}; valid: 'zero', 'sample'")
+        if self.torso not in ("sample", "neutral"):
+            raise ConfigError(f"torso: {self.torso!r}; valid: 'sample', 'neutral'")
         if self.resample_s <= 0:
             raise ConfigError(f"resample_s: {self.resample_s}; must be > 0")
         if not 0.0 <= self.arm_fraction <= 1.0:
@@ -76,7 +80,7 @@ class ExerciseService(Service[ExerciseConfig]):
             self.next_draw = self.ticks
 
     def _draw(self) -> None:
-        c = sample_command(self.rng, LOW, HIGH)
+        c = sample_command(self.rng, LOW, HIGH) if self.cfg.torso == "sample" else NEUTRAL
         vel = [c.vx, c.vy, c.wz] if self.cfg.velocity == "sample" else [0.0, 0.0, 0.0]
         self.cmd = BodyCommand(vel=np.array(vel), rpy=np.array([c.roll, c.pitch, c.yaw]),
                                height=c.height)  # fmt: skip
