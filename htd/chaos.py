@@ -336,7 +336,9 @@ def recorder_hang(a: argparse.Namespace) -> Outcome:
         episodes = st.watch.starts(t0)
     files = sorted(out.rglob("*.mcap"))
     complete = merged = mislabelled = 0
+    counted = 0  # episodes without a file, by the recorder's own stats
     for f in files:
+        counted += int(read_metadata(f).get("recorder_stats", {}).get("episodes_missed", 0))
         meta = read_metadata(f).get("episode", {})
         evs = [m.EpisodeEvent.decode(d) for _, _, d in _iter(f, {m.EPISODE.suffix})]
         ids = {(int(e.event), int(e.episode)) for e in evs}
@@ -349,7 +351,8 @@ def recorder_hang(a: argparse.Namespace) -> Outcome:
         mislabelled += starts != stops or [str(i) for i in starts] != [meta.get("episode")]
     figs = {"hang_s": a.hang_s, "episodes_during": episodes, "files": len(files),
             "complete": complete, "incomplete": len(files) - complete, "merged": merged,
-            "mislabelled": mislabelled, "folder": str(out)}  # fmt: skip
+            "mislabelled": mislabelled, "missed_by_recorder": counted,
+            "folder": str(out)}  # fmt: skip
     what = (f"{len(files) - complete} file(s) across the hang marked incomplete; "
             f"{complete} complete, each one episode") if not (merged or mislabelled) else (
             "a complete file holds more than one episode, or the wrong one")  # fmt: skip

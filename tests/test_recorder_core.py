@@ -174,6 +174,23 @@ def test_the_stop_of_an_episode_never_seen_starting_is_not_put_into_the_next_fil
     assert [float(x.height) for t, x in msgs if t.endswith("cmd/body")] == [0.2]  # type: ignore[attr-defined]
     assert meta["episode"][0]["complete"] == "true"
     assert rec.session.held_dropped == 2
+    assert rec.session.episodes_missed == 1  # episode 2: no file
+
+
+def test_episodes_that_went_by_unseen_are_counted(tmp_path: Path) -> None:
+    """By the sim's episode numbers: a hang that loses 3's stop, 4 and 5 whole and 6's start
+    leaves 4, 5 and 6 without a file (3's file is marked incomplete, not missed)."""
+    rec, feed = recorder(tmp_path)
+    feed.start(episode=3)
+    feed.stop(episode=6)
+    feed.start(episode=7)
+    feed.stop(episode=7)
+    rec.close()
+    assert rec.session.episodes_missed == 3
+    assert "episodes_missed=3" in rec.detail()
+    # in the stats of the file whose window they went by in: 3's
+    assert contents(rec.files[0])[1]["recorder_stats"][0]["episodes_missed"] == "3"
+    assert contents(rec.files[1])[1]["recorder_stats"][0]["episodes_missed"] == "0"
 
 
 def test_sequence_gaps_are_counted_and_stored(tmp_path: Path) -> None:

@@ -98,6 +98,7 @@ class Recorder:
         self.write_ms: deque[float] = deque(maxlen=100_000)  # per message written [ms]
         self._start: tuple[EpisodeEvent, int] | None = None  # start event, its wall ns
         self._start_lost = 0  # episode events lost in the window before the start
+        self._last_episode: int | None = None  # the highest episode number seen
         self._held: deque[Held] = deque()
         self._types: dict[str, type[Message]] = {}  # per suffix, fixed by the first message
         self._seq = SeqTracker()
@@ -165,7 +166,7 @@ class Recorder:
         return (
             f"{head}{where} msgs={s.received} gaps={s.gaps} bad={s.bad} "
             f"held={self.held} held_dropped={s.held_dropped} not_written={s.not_written} "
-            f"files={len(self.files)}"
+            f"files={len(self.files)} episodes_missed={s.episodes_missed}"
         )
 
     # -- internals -------------------------------------------------------------------------
@@ -204,7 +205,19 @@ class Recorder:
             self._held.append(Held(suffix, data, recv_ns))
             self._expire_held(recv_ns)
 
+    def _missed(self, ev: EpisodeEvent) -> None:
+        """Count the episodes that went by unseen: numbers skipped since the last event,
+        and the episode of a stop whose start never came (it has no file)."""
+        n, last = int(ev.episode), self._last_episode
+        missed = max(0, n - last - 1) if last is not None else 0
+        if int(ev.event) == 1 and (self._start is None or int(self._start[0].episode) != n):
+            missed += n != last  # its start was not seen
+        self.session.episodes_missed += missed
+        self.window.episodes_missed += missed
+        self._last_episode = n if last is None else max(last, n)
+
     def _on_episode(self, ev: EpisodeEvent, data: bytes, recv_ns: int) -> None:
+        self._missed(ev)
         if int(ev.event) == 0:  # start
             if self.cfg.split == "episode":
                 if self.file is not None:

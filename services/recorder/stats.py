@@ -39,6 +39,8 @@ class Stats:
     keys: dict[str, KeyStats] = field(default_factory=dict)
     held_dropped: int = 0  # received outside an episode and older than hold_s
     not_written: int = 0  # received while recording was stopped by a write error
+    #: episodes with no file: their start never arrived (by the sim's episode numbers)
+    episodes_missed: int = 0
 
     def key(self, key: str) -> KeyStats:
         ks = self.keys.get(key)
@@ -71,6 +73,7 @@ class Stats:
             "restarts": str(sum(k.restarts for k in self.keys.values())),
             "held_dropped": str(self.held_dropped),
             "not_written": str(self.not_written),
+            "episodes_missed": str(self.episodes_missed),
         }
         for key in sorted(self.keys):
             out[key] = json.dumps(self.keys[key].as_dict(), sort_keys=True)
