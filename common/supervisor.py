@@ -157,7 +157,9 @@ def check_service_configs(profile: Profile, resolve: Resolve) -> None:
         from_dict(cls.config_type, profile.resolved(spec), prefix=f"service.{spec.name}.config.")
 
 
-def _pdeathsig() -> None:  # runs in the child between fork and exec
+def set_pdeathsig() -> None:
+    """SIGTERM this process when its parent dies (Linux PR_SET_PDEATHSIG); also used as a
+    `preexec_fn`, in the child between fork and exec."""
     libc = ctypes.CDLL("libc.so.6", use_errno=True)
     libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
@@ -172,7 +174,7 @@ class Child:
     reported: bool = False  # its exit without restart was logged
 
     def start(self) -> None:
-        self.proc = subprocess.Popen(self.argv, preexec_fn=_pdeathsig)
+        self.proc = subprocess.Popen(self.argv, preexec_fn=set_pdeathsig)
         log.info("started %s (pid %d)", self.spec.name, self.proc.pid)
 
 

@@ -312,7 +312,9 @@ def flood(a: argparse.Namespace) -> Outcome:
 
 
 def recorder_hang(a: argparse.Namespace) -> Outcome:
-    from training.episodes import _iter, read_metadata
+    from mcap.reader import make_reader
+
+    from training.episodes import read_metadata
 
     out = Path(tempfile.mkdtemp(prefix="htd-chaos-rec-"))
     base = load_profile("sim-lockstep", resolve=service_class)
@@ -340,7 +342,9 @@ def recorder_hang(a: argparse.Namespace) -> Outcome:
     for f in files:
         counted += int(read_metadata(f).get("recorder_stats", {}).get("episodes_missed", 0))
         meta = read_metadata(f).get("episode", {})
-        evs = [m.EpisodeEvent.decode(d) for _, _, d in _iter(f, {m.EPISODE.suffix})]
+        with f.open("rb") as fh:  # the plain MCAP reader
+            evs = [m.EpisodeEvent.decode(msg.data) for _, ch, msg in make_reader(fh).iter_messages()
+                   if ch.topic.endswith("/" + m.EPISODE.suffix)]  # fmt: skip
         ids = {(int(e.event), int(e.episode)) for e in evs}
         if meta.get("complete") != "true":
             continue  # marked incomplete (or the recorder never closed it): training skips it

@@ -161,9 +161,9 @@ def split(seeds: list[int], jobs: int) -> list[list[int]]:
 
 def _die_with_parent(parent: int) -> None:
     """Pool initializer: SIGTERM this worker when the process that made the pool dies."""
-    from common.supervisor import _pdeathsig
+    from common.supervisor import set_pdeathsig
 
-    _pdeathsig()
+    set_pdeathsig()
     if os.getppid() != parent:  # it died before the line above
         os._exit(1)
 

@@ -10,7 +10,6 @@ binary itself (`rerun_cli/rerun`), in a process group of its own with PR_SET_PDE
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import importlib.util
 import logging
 import os
@@ -23,6 +22,7 @@ import time
 from pathlib import Path
 
 from common.config import ConfigError
+from common.supervisor import set_pdeathsig
 
 log = logging.getLogger("htd.viewer")
 
@@ -38,11 +38,6 @@ def rerun_binary() -> str:
     if found is None:
         raise ConfigError("viewer: no rerun executable (install rerun-sdk==0.41.0)")
     return found  # a launcher: stopping the whole process group still ends its child
-
-
-def _pdeathsig() -> None:  # runs in the child between fork and exec
-    libc = ctypes.CDLL("libc.so.6", use_errno=True)
-    libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
 class RerunProcess:
@@ -63,7 +58,7 @@ class RerunProcess:
             stderr=subprocess.STDOUT,
             env=env,
             start_new_session=True,  # own process group: stop() ends everything it starts
-            preexec_fn=_pdeathsig,
+            preexec_fn=set_pdeathsig,
         )
         log.info("viewer: started %s (pid %d): %s", name, self.proc.pid, " ".join(self.argv))
 
