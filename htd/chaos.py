@@ -334,17 +334,20 @@ def recorder_hang(a: argparse.Namespace) -> Outcome:
         os.kill(pid, signal.SIGSTOP)
         time.sleep(a.hang_s)
         os.kill(pid, signal.SIGCONT)
-        time.sleep(max(a.settle_s, 3.0))
-        episodes = st.watch.starts(t0)
+        time.sleep(max(a.settle_s, 6.0))  # a hang past the lease: zenoh links again first
+        seen = {int(ev.episode) for t, ev in st.watch.events if t >= t0 and int(ev.event) == 0}
+        episodes = len(seen)
     files = sorted(out.rglob("*.mcap"))
     complete = merged = mislabelled = 0
     counted = 0  # episodes without a file, by the recorder's own stats
+    filed = set()
     for f in files:
         counted += int(read_metadata(f).get("recorder_stats", {}).get("episodes_missed", 0))
         meta = read_metadata(f).get("episode", {})
+        filed.add(int(meta.get("episode", -1)))
         with f.open("rb") as fh:  # the plain MCAP reader
             evs = [m.EpisodeEvent.decode(msg.data) for _, ch, msg in make_reader(fh).iter_messages()
-                   if ch.topic.endswith("/" + m.EPISODE.suffix)]  # fmt: skip
+                   if ch.topic == f"htd/{prof.bus.robot}/{m.EPISODE.suffix}"]  # fmt: skip
         ids = {(int(e.event), int(e.episode)) for e in evs}
         if meta.get("complete") != "true":
             continue  # marked incomplete (or the recorder never closed it): training skips it
@@ -353,9 +356,10 @@ def recorder_hang(a: argparse.Namespace) -> Outcome:
         stops = [i for k, i in ids if k == 1]
         merged += len(starts) > 1 or len(stops) > 1
         mislabelled += starts != stops or [str(i) for i in starts] != [meta.get("episode")]
-    figs = {"hang_s": a.hang_s, "episodes_during": episodes, "files": len(files),
+    figs = {"hang_s": a.hang_s, "episodes_since_hang": episodes, "files": len(files),
             "complete": complete, "incomplete": len(files) - complete, "merged": merged,
-            "mislabelled": mislabelled, "missed_by_recorder": counted,
+            "mislabelled": mislabelled, "episodes_without_file": len(seen - filed),
+            "missed_by_recorder": counted,
             "folder": str(out)}  # fmt: skip
     what = (f"{len(files) - complete} file(s) across the hang marked incomplete; "
             f"{complete} complete, each one episode") if not (merged or mislabelled) else (
