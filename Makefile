@@ -52,7 +52,7 @@ demo-bus: $(STAMP)
 	$(VENV)/bin/htd ps; \
 	wait
 
-# The fault scenarios of docs/reliability.md against real processes (~3 min): a table.
+# The fault scenarios of docs/reliability.md against real processes (~2 min): a table.
 chaos: $(STAMP)
 	$(VENV)/bin/htd chaos
 

@@ -35,7 +35,7 @@ def test_the_table_says_which_targets_were_missed() -> None:
     assert "flood" in lines[2] and " NO " in lines[2] and "falls=3" in lines[2]
 
 
-@pytest.mark.slow  # ~3.5 min: every scenario, each a profile of real processes
+@pytest.mark.slow  # ~105 s: every scenario, each a profile of real processes
 def test_every_scenario_meets_its_target(tmp_path) -> None:  # type: ignore[no-untyped-def]
     out = subprocess.run(
         htd_cmd("chaos", "--json", "--hang-s", "3", "--flood-s", "3"),
