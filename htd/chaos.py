@@ -143,6 +143,13 @@ class Watch:
         best = max(range(len(ts) - 1), key=lambda i: ts[i + 1] - ts[i])
         return ts[best], ts[best + 1] - ts[best]
 
+    def wait_resumed(self, t0: float, ns0: int, timeout_s: float) -> float | None:
+        """`resumed_after(t0, ns0)`, waiting up to `timeout_s` for it."""
+        deadline = time.monotonic() + timeout_s
+        while (r := self.resumed_after(t0, ns0)) is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return r
+
     def resumed_after(self, t0: float, ns0: int) -> float | None:
         """Wall seconds from t0 until the stamps passed ns0 + one step (None: never)."""
         for t, ns in self.stamps:
@@ -198,9 +205,11 @@ class Stack:
         return None
 
 
-def profile(name: str, rendezvous: str, over: dict[str, dict[str, Any]],
+def profile(name: str | Profile, rendezvous: str, over: dict[str, dict[str, Any]],
             bus: dict[str, Any] | None = None) -> Profile:  # fmt: skip
-    prof = with_overrides(load_profile(name, resolve=service_class), over)
+    """A launch profile (by name, or as given) with `over` and the bus on `rendezvous`."""
+    base = load_profile(name, resolve=service_class) if isinstance(name, str) else name
+    prof = with_overrides(base, over)
     cfg = merge(to_dict(prof.bus), {"rendezvous": rendezvous, **(bus or {})})
     return replace(prof, bus=from_dict(BusConfig, cfg, prefix="bus."))
 
@@ -237,10 +246,7 @@ def kill_lbc(a: argparse.Namespace) -> Outcome:
         restart = st.wait_new_pid("lbc", old, 60)
         t_new = time.monotonic()
         ns_new = st.watch.ns_at(t_new)
-        deadline = time.monotonic() + 90
-        while st.watch.resumed_after(t_new, ns_new) is None and time.monotonic() < deadline:
-            time.sleep(0.05)
-        resumed = st.watch.resumed_after(t_new, ns_new)
+        resumed = st.watch.wait_resumed(t_new, ns_new, 90)
         time.sleep(a.settle_s)
         falls = st.watch.falls(t0)
         stepped = (ns_new - st.watch.ns_at(t0)) / 1e9  # kill -> restart
@@ -264,10 +270,7 @@ def hang_lbc(a: argparse.Namespace) -> Outcome:
         time.sleep(a.hang_s)
         ns1, t1 = st.watch.sim_ns(), time.monotonic()
         os.kill(pid, signal.SIGCONT)
-        deadline = time.monotonic() + 60
-        while st.watch.resumed_after(t1, ns1) is None and time.monotonic() < deadline:
-            time.sleep(0.05)
-        resumed = st.watch.resumed_after(t1, ns1)
+        resumed = st.watch.wait_resumed(t1, ns1, 60)
         time.sleep(a.settle_s)
         falls = st.watch.falls(t0)
         during = st.watch.advanced_s(t0 + 1.0, t1)  # past the ack timeout
@@ -322,10 +325,7 @@ def recorder_hang(a: argparse.Namespace) -> Outcome:
         "recorder", "recorder", after=("sim",), config={"out_dir": str(out), "profile": base.name}
     )
     base = replace(base, service=(*base.service, rec))
-    over = {"sim": {"episode_s": 1.0, "cameras": []}}
-    prof = with_overrides(base, over)
-    bus = merge(to_dict(prof.bus), {"rendezvous": _rdv()})
-    prof = replace(prof, bus=from_dict(BusConfig, bus, prefix="bus."))
+    prof = profile(base, _rdv(), {"sim": {"episode_s": 1.0, "cameras": []}})
     with Stack(prof, a.start_timeout) as st:
         time.sleep(a.settle_s)
         pid = st.pid("recorder")
@@ -371,12 +371,12 @@ STRANGER = """
 import sys, time
 from common.bus import BusConfig, ZenohBus
 from common import messages as m
-rdv, pki = sys.argv[1], sys.argv[2]
+rdv, seed = sys.argv[1], int(sys.argv[2])
 try:
     with ZenohBus(BusConfig(rendezvous=rdv.replace("tls/", "tcp/"))) as bus:
         r = bus.publisher(m.SIM_RESET)
         for _ in range(20):
-            r.put(m.ResetRequest(task=b"", seed=424242), sim_ns=0)  # STRANGER_SEED
+            r.put(m.ResetRequest(task=b"", seed=seed), sim_ns=0)
             time.sleep(0.05)
         print("alive", len(bus.alive(timeout=1.0)))
 except Exception as e:
@@ -411,7 +411,7 @@ def stranger(a: argparse.Namespace) -> Outcome:
                          sim_ns=0)  # fmt: skip
                 time.sleep(0.05)
         plain = subprocess.run([sys.executable, "-c", STRANGER, st.prof.bus.rendezvous,
-                                str(pki)], capture_output=True, text=True, timeout=60,
+                                str(STRANGER_SEED)], capture_output=True, text=True, timeout=60,
                                cwd=Path(__file__).resolve().parent.parent)  # fmt: skip
         time.sleep(2.0)
         got_resets = sum(int(r.seed) == STRANGER_SEED for r in iter(resets.try_recv, None))

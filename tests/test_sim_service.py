@@ -36,6 +36,15 @@ def make_sim(**over: object) -> tuple[SimService, MemBus]:
     return sim, bus
 
 
+def step_until_done(sim: SimService, steps: int = 100) -> None:
+    """Step until the sim holds after its last episode (at most `steps`), then tear down."""
+    for _ in range(steps):
+        sim.sim_step()
+        if sim.done:
+            break
+    sim.teardown()
+
+
 def run(seed: int, steps: int = 60) -> list[bytes]:
     sim, bus = make_sim(seed=seed)
     joints = bus.subscriber(m.JOINTS, mode="fifo", depth=1000)
@@ -163,11 +172,7 @@ def test_with_seeds_the_sim_runs_them_in_turn_and_holds_after_the_last() -> None
     assert (sim.episode, sim.seed) == (0, 7)  # the first of `seeds`, not `seed`
     events = bus.subscriber(m.EPISODE, mode="fifo")
     bus.publisher(m.SIM_RESET).put(m.ResetRequest(task="", seed=9), sim_ns=0)
-    for _ in range(100):
-        sim.sim_step()
-        if sim.done:
-            break
-    sim.teardown()
+    step_until_done(sim)
     got = [(int(e.event), int(e.seed), text(e.reason)) for e in iter(events.try_recv, None)]
     assert got == [(1, 7, "request"), (0, 9, ""), (1, 9, "timeout"), (0, 3, ""),
                    (1, 3, "timeout")]  # fmt: skip
@@ -282,11 +287,7 @@ def test_each_episode_stop_comes_after_its_stage_report() -> None:
     sim, bus = make_sim(seeds=(7, 3), episodes=2, episode_s=0.05, end_on=())
     raw = bus.raw_subscriber(depth=1 << 16)
     bus.publisher(m.SIM_RESET).put(m.ResetRequest(task="", seed=9), sim_ns=0)
-    for _ in range(100):
-        sim.sim_step()
-        if sim.done:
-            break
-    sim.teardown()
+    step_until_done(sim)
     from common.wire import decode_any
 
     seq = []
